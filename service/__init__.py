@@ -1,0 +1,3 @@
+"""pi-observer: the companion-computer service (daemon, replay, paper reproduction)."""
+
+__version__ = "0.1.0"

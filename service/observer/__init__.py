@@ -1,0 +1,1 @@
+"""The observers: pure numpy, no I/O. ``paper`` is the literal reference of the paper."""

@@ -25,8 +25,12 @@ import numpy as np
 from .filters import characteristic_coefficients
 
 AXES = ("north", "east", "down")
-WEIGHT_NAMES = ("gain", "drag", "bias")
-N_CHANNELS = 7  # y_N, y_E, y_D, u_N, u_E, u_D, 1
+# The learned weights, in the paper's W: one thrust gain shared by the three axes (thrust/mass
+# is one property of the vehicle), a drag per axis, a horizontal bias per axis (steady wind
+# force, trim); the vertical bias is gravity, declared, not learned.
+WEIGHT_NAMES = ("gain", "drag_n", "drag_e", "drag_d", "bias_n", "bias_e")
+N_WEIGHTS = len(WEIGHT_NAMES)
+N_CHANNELS = 7  # filtered channels: y_N, y_E, y_D, u_N, u_E, u_D, 1
 
 
 @dataclass(frozen=True)
@@ -35,20 +39,21 @@ class FlightConfig:
 
     poles: tuple[float, ...] = (-1.0, -1.01)
     forgetting: float = 0.9995  # RLS forgetting per accepted sample (memory ~ 1/(1-f) samples)
-    initial_covariance: float = 100.0  # P(0) = this * I for each axis's 3 weights
+    initial_covariance: float = 100.0  # P(0) = this * I over the weights
     max_covariance_trace: float = 1.0e4  # covariance bound: no wind-up without excitation
-    dead_zone_sigma: float = 1.0  # no adaptation while |residual| < this * position noise
+    dead_zone_sigma: float = 1.0  # no adaptation while every |residual| < this * position noise
     position_noise_m: float = 0.05  # std of the position measurement (R of the correction)
     process_noise: float = 0.03  # q (m^2/s^3): white acceleration the learned model misses
     innovation_gate_sigma: float = 6.0  # reject a position whose innovation exceeds this * sqrt(S)
+    gate_max_consecutive: int = 10  # after this many rejections in a row, believe y and restart v
     gap_s: float = 1.0  # a longer interval restarts filters and velocity (weights are kept)
     warmup_s: float = 3.0  # adaptation waits this long after a (re)start for filter transients
     hover_thrust: float = 0.5  # prior: normalised thrust that holds hover (PX4's MPC_THR_HOVER)
-    gravity: float = 9.81  # the declared physics of the vertical axis: its bias weight is fixed to g
-    gate_max_consecutive: int = 10  # after this many rejections in a row, believe y and restart v
-    weight_min: tuple[float, float, float] = (0.0, -5.0, -30.0)
-    weight_max: tuple[float, float, float] = (100.0, 0.0, 30.0)
-    initial_velocity_std: float = 2.0
+    gravity: float = 9.81  # declared physics: the vertical axis's bias
+    gain_bounds: tuple[float, float] = (1.0, 100.0)  # projection bounds of each weight kind
+    drag_bounds: tuple[float, float] = (-5.0, 0.0)
+    bias_bounds: tuple[float, float] = (-30.0, 30.0)
+    initial_velocity_std: float = 2.0  # m/s, velocity uncertainty at a (re)start
 
     def __post_init__(self) -> None:
         poles = np.asarray(self.poles, dtype=complex)
@@ -61,33 +66,54 @@ class FlightConfig:
         if not 0.9 < self.forgetting <= 1.0:
             raise ValueError(f"forgetting: must be in (0.9, 1], got {self.forgetting}")
         for name in ("initial_covariance", "max_covariance_trace", "position_noise_m", "process_noise",
-                     "gap_s", "innovation_gate_sigma", "initial_velocity_std"):
+                     "gap_s", "innovation_gate_sigma", "initial_velocity_std", "gravity"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
         for name in ("dead_zone_sigma", "warmup_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
-        lo, hi = np.asarray(self.weight_min), np.asarray(self.weight_max)
-        if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
-            raise ValueError("weight_min/weight_max: three bounds each, min < max")
+        if not self.gate_max_consecutive >= 1:
+            raise ValueError(f"gate_max_consecutive: must be >= 1, got {self.gate_max_consecutive}")
         if not 0.05 <= self.hover_thrust <= 1.0:
             raise ValueError(f"hover_thrust: must be in [0.05, 1], got {self.hover_thrust}")
-        W0 = self.initial_weights()
+        for name in ("gain_bounds", "drag_bounds", "bias_bounds"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: need min < max, got {getattr(self, name)}")
+        W0, (lo, hi) = self.initial_weights(), self.bounds()
         if np.any(W0 < lo) or np.any(W0 > hi):
-            raise ValueError("weight bounds must contain the prior weights (gain g/hover_thrust, drag 0, bias 0 / g)")
+            raise ValueError("gain_bounds/drag_bounds/bias_bounds must contain the prior "
+                             f"weights {W0.tolist()} (gain = gravity / hover_thrust)")
 
     def initial_weights(self) -> np.ndarray:
-        """The prior W (3 axes x [gain, drag, bias]): hover thrust balances gravity, no drag, no bias."""
-        W0 = np.zeros((3, 3))
-        W0[:, 0] = self.gravity / self.hover_thrust
-        W0[2, 2] = self.gravity
+        """The prior W (N_WEIGHTS,): hover thrust balances gravity, no drag, no bias."""
+        W0 = np.zeros(N_WEIGHTS)
+        W0[0] = self.gravity / self.hover_thrust
         return W0
 
-    def adapted(self) -> np.ndarray:
-        """Which weights adapt (3 x 3 bool): all but the vertical bias, which is gravity."""
-        mask = np.ones((3, 3), dtype=bool)
-        mask[2, 2] = False
-        return mask
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Projection box (lower, upper), each (N_WEIGHTS,)."""
+        kinds = [self.gain_bounds] + [self.drag_bounds] * 3 + [self.bias_bounds] * 2
+        return np.array([k[0] for k in kinds], dtype=float), np.array([k[1] for k in kinds], dtype=float)
+
+
+def regression_matrix(phi_u: np.ndarray, phi_v: np.ndarray, phi_1: np.ndarray) -> np.ndarray:
+    """Phi (N, 3, N_WEIGHTS): row a maps the weights to s^n/P y_a (minus gravity for down)."""
+    N = phi_u.shape[0]
+    Phi = np.zeros((N, 3, N_WEIGHTS))
+    Phi[:, :, 0] = phi_u
+    Phi[:, 0, 1], Phi[:, 1, 2], Phi[:, 2, 3] = phi_v[:, 0], phi_v[:, 1], phi_v[:, 2]
+    Phi[:, 0, 4] = Phi[:, 1, 5] = phi_1
+    return Phi
+
+
+def model_coefficients(W: np.ndarray, gravity: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-axis (gain, drag, bias), each (N, 3), of v' = gain u + drag v + bias."""
+    N = W.shape[0]
+    gain = np.repeat(W[:, 0:1], 3, axis=1)
+    drag = W[:, 1:4]
+    bias = np.concatenate([W[:, 4:6], np.full((N, 1), gravity)], axis=1)
+    return gain, drag, bias
 
 
 class ModalDiscretisation:
@@ -142,17 +168,29 @@ def thrust_vector_ned(quat_wxyz: np.ndarray, thrust: np.ndarray) -> np.ndarray:
     return -thrust[:, None] * bz
 
 
+def project(W: np.ndarray, P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Projection of W (N, w) onto the box [lo, hi] in the metric of P^-1 (Ioannou and Sun's
+    projection for least squares), one violated face at a time: a weight pushed past its bound is
+    put on it, and the weights correlated with it move as P says, so the others stay consistent."""
+    W = W.copy()
+    for i in range(W.shape[1]):
+        over = np.where(W[:, i] > hi[i], W[:, i] - hi[i], np.where(W[:, i] < lo[i], W[:, i] - lo[i], 0.0))
+        if over.any():
+            W -= P[:, :, i] * (over / P[:, i, i])[:, None]
+    return np.clip(W, lo, hi)
+
+
 @dataclass
 class FlightEstimate:
     """One step's output for N runs: velocity and position estimates, weights, diagnostics."""
 
     vel_ned: np.ndarray  # (N, 3)
     pos_ned: np.ndarray  # (N, 3) the model's position
-    weights: np.ndarray  # (N, 3, 3) axis x [gain, drag, bias]
-    residual: np.ndarray  # (N, 3) regression residual (the output error of the filter model)
+    weights: np.ndarray  # (N, N_WEIGHTS), named by WEIGHT_NAMES
+    residual: np.ndarray  # (N, 3) regression residual: the output error of the filter model
     innovation: np.ndarray  # (N, 3) y - predicted position
     rejected: np.ndarray  # (N, 3) bool: position rejected by the innovation gate
-    adapting: np.ndarray  # (N, 3) bool: weights moved this step
+    adapting: np.ndarray  # (N,) bool: the weights moved this step
 
 
 @dataclass
@@ -160,29 +198,26 @@ class FlightCounters:
     """What the observer did, for logs and reports."""
 
     steps: int = 0
-    restarts: int = 0
-    gated: int = 0
-    track_resets: int = 0
+    restarts: int = 0  # runs restarted after a gap
+    gated: int = 0  # positions rejected by the innovation gate
+    track_resets: int = 0  # the gate gave up and believed the measurement
 
 
 class FlightObserver:
     """Batched flight observer. ``step(dt, pos, quat, thrust)`` per position sample; see module doc."""
 
-    def __init__(self, config: FlightConfig | None = None, batch: int = 1):
+    def __init__(self, config: FlightConfig | None = None, batch: int = 1, adapt: bool = True):
         self.cfg = config or FlightConfig()
         self.N = int(batch)
+        self.adapt = adapt  # False: the weights stay as set (the oracle uses the true ones)
         self.disc = ModalDiscretisation(self.cfg.poles)
         self.n = self.disc.lam.size
         self.counters = FlightCounters()
-        self._lo = np.asarray(self.cfg.weight_min, dtype=float)
-        self._hi = np.asarray(self.cfg.weight_max, dtype=float)
-        self._mask = self.cfg.adapted().astype(float)
-        self._thrust_default = self.cfg.hover_thrust
+        self._lo, self._hi = self.cfg.bounds()
         self.reset(weights=True)
 
-    # --- state management -------------------------------------------------------------------
     def reset(self, weights: bool = False) -> None:
-        """Forget the filters and the velocity (next sample starts afresh); ``weights`` too if asked."""
+        """Forget the filters and the velocity (the next sample starts afresh); ``weights`` too if asked."""
         N, n = self.N, self.n
         self.chi = np.zeros((N, N_CHANNELS, n))
         self.last_in = np.zeros((N, N_CHANNELS))
@@ -192,108 +227,124 @@ class FlightObserver:
         self.since_start = np.zeros(N)
         self.gated_run = np.zeros((N, 3), dtype=np.int64)
         if weights:
-            self.W = np.broadcast_to(self.cfg.initial_weights(), (N, 3, 3)).copy()
-            P0 = np.eye(3)[None] * self.cfg.adapted()[:, :, None] * self.cfg.initial_covariance  # (3 axes, 3, 3)
-            self.P = np.broadcast_to(P0, (N, 3, 3, 3)).copy()
+            self.W = np.broadcast_to(self.cfg.initial_weights(), (N, N_WEIGHTS)).copy()
+            self.P = np.broadcast_to(np.eye(N_WEIGHTS) * self.cfg.initial_covariance, (N, N_WEIGHTS, N_WEIGHTS)).copy()
+
+    def set_weights(self, W: np.ndarray) -> None:
+        """Set W (N_WEIGHTS,) or (N, N_WEIGHTS), projected onto the bounds."""
+        self.W = np.clip(np.broadcast_to(np.asarray(W, dtype=float), (self.N, N_WEIGHTS)), self._lo, self._hi).copy()
 
     def _start(self, mask: np.ndarray, y: np.ndarray, inputs: np.ndarray) -> None:
-        """(Re)start runs in ``mask``: filters at rest for the current inputs, velocity unknown."""
-        rest = np.zeros((mask.sum(), N_CHANNELS, self.n))
-        rest[:, :, 0] = inputs[mask] / self.disc.l[0]  # equilibrium of chi' = A chi + B c: chi = c/l0 e1
+        """(Re)start the runs in ``mask``: filters at rest for the current inputs, velocity unknown."""
+        rest = np.zeros((int(mask.sum()), N_CHANNELS, self.n))
+        rest[:, :, 0] = inputs[mask] / self.disc.l[0]  # rest of chi' = A chi + B c is chi = (c / l0) e1
         self.chi[mask] = rest
         self.last_in[mask] = inputs[mask]
         self.kf_x[mask, :, 0] = y[mask]
         self.kf_x[mask, :, 1] = 0.0
-        P0 = np.diag([self.cfg.position_noise_m ** 2, self.cfg.initial_velocity_std ** 2])
-        self.kf_P[mask] = P0
+        self.kf_P[mask] = np.diag([self.cfg.position_noise_m ** 2, self.cfg.initial_velocity_std ** 2])
         self.started[mask] = True
         self.since_start[mask] = 0.0
+        self.gated_run[mask] = 0
 
-    # --- the step ---------------------------------------------------------------------------
-    def step(self, dt, pos_ned, quat_wxyz, thrust=None) -> FlightEstimate:
-        """Advance by dt (s) to a new position sample, with the latest attitude and thrust setpoint.
-
-        Shapes: dt scalar or (N,); pos (N,3) or (3,); quat (N,4) or (4,); thrust None, scalar or (N,).
-        Non-finite inputs or dt <= 0 raise ValueError before any state changes.
-        """
+    def _inputs(self, dt, pos_ned, quat_wxyz, thrust):
+        """Validate and broadcast one step's inputs; raise ValueError before any state changes."""
         N = self.N
         dt = np.broadcast_to(np.asarray(dt, dtype=float), (N,))
         y = np.broadcast_to(np.asarray(pos_ned, dtype=float), (N, 3))
         q = np.broadcast_to(np.asarray(quat_wxyz, dtype=float), (N, 4))
-        T = np.broadcast_to(np.asarray(self._thrust_default if thrust is None else thrust, dtype=float), (N,))
-        if not (np.all(np.isfinite(dt)) and np.all(np.isfinite(y)) and np.all(np.isfinite(q)) and np.all(np.isfinite(T))):
+        T = np.broadcast_to(np.asarray(self.cfg.hover_thrust if thrust is None else thrust, dtype=float), (N,))
+        if not (np.isfinite(dt).all() and np.isfinite(y).all() and np.isfinite(q).all() and np.isfinite(T).all()):
             raise ValueError("flight observer: non-finite input (NaN or inf) rejected; state unchanged")
-        if np.any(dt <= 0.0):
-            raise ValueError(f"flight observer: sample interval must be > 0 s, got {dt[dt <= 0.0][0]!r}; state unchanged")
-        qn = np.linalg.norm(q, axis=1, keepdims=True)
-        if np.any(qn < 0.5) or np.any(qn > 2.0):
+        if (dt <= 0.0).any():
+            raise ValueError(f"flight observer: sample interval must be > 0 s, got {float(dt[dt <= 0.0][0])!r}; "
+                             "state unchanged")
+        qn = np.sqrt(np.einsum("Ni,Ni->N", q, q))[:, None]
+        if (qn < 0.5).any() or (qn > 2.0).any():
             raise ValueError("flight observer: attitude quaternion is far from unit norm; state unchanged")
-        q = q / qn
-        u = thrust_vector_ned(q, T)
-        inputs = np.concatenate([y, u, np.ones((N, 1))], axis=1)
+        u = thrust_vector_ned(q / qn, T)
+        return dt, y, u, np.concatenate([y, u, np.ones((N, 1))], axis=1)
 
-        restart = ~self.started | (dt > self.cfg.gap_s)
+    def step(self, dt, pos_ned, quat_wxyz, thrust=None) -> FlightEstimate:
+        """Advance by dt (s) to a new position sample, with the latest attitude and thrust setpoint.
+
+        Shapes: dt scalar or (N,); pos (N,3) or (3,); quat (N,4) or (4,); thrust None (the link has
+        none: the hover thrust is assumed), scalar or (N,). Non-finite inputs, dt <= 0 or a
+        non-unit quaternion raise ValueError before any state changes.
+        """
+        dt, y, u, inputs = self._inputs(dt, pos_ned, quat_wxyz, thrust)
+        cfg, N, n = self.cfg, self.N, self.n
+        restart = ~self.started | (dt > cfg.gap_s)
         if restart.any():
             self.counters.restarts += int((restart & self.started).sum())
             self._start(restart, y, inputs)
         run = ~restart
-        cfg = self.cfg
-        # 1. the filter bank (9) for all channels, first-order hold between samples.
+
+        # 1. The filter bank (9) on every channel, first-order hold between samples.
         Ad, G0, G1 = self.disc(dt)
         prev = self.last_in
-        chi = np.einsum("Nij,Ncj->Nci", Ad, self.chi) + prev[:, :, None] * G0[:, None, :] + (inputs - prev)[:, :, None] * G1[:, None, :]
+        chi = (np.einsum("Nij,Ncj->Nci", Ad, self.chi) + prev[:, :, None] * G0[:, None, :]
+               + (inputs - prev)[:, :, None] * G1[:, None, :])
         chi[restart] = self.chi[restart]
         self.chi = chi
         self.since_start[run] += dt[run]
 
-        # 2. the regression per axis: zeta = s^n/P y, phi = [s^{n-2}/P u, s^{n-1}/P y, s^{n-2}/P 1].
-        n, lcoef = self.n, self.disc.l
-        chi_y, chi_u, chi_1 = chi[:, 0:3, :], chi[:, 3:6, :], chi[:, 6, :]
-        zeta = y - np.einsum("Naj,j->Na", chi_y, lcoef)
-        phi = np.stack([chi_u[:, :, n - 2], chi_y[:, :, n - 1], np.broadcast_to(chi_1[:, None, n - 2], (N, 3))], axis=2)
-        resid = zeta - np.einsum("Naw,Naw->Na", self.W, phi)
-        # Normalised least squares with forgetting, dead zone, covariance bound, projection.
+        # 2. The regression: s^n/P y = W . Phi, with the declared gravity moved to the left side.
+        chi_y, chi_u, chi_1 = chi[:, 0:3, :], chi[:, 3:6, :], chi[:, 6, n - 2]
+        zeta = y - np.einsum("Naj,j->Na", chi_y, self.disc.l)
+        zeta[:, 2] -= cfg.gravity * chi_1
+        Phi = regression_matrix(chi_u[:, :, n - 2], chi_y[:, :, n - 1], chi_1)
+        resid = zeta - np.einsum("Naw,Nw->Na", Phi, self.W)
         delta = cfg.dead_zone_sigma * cfg.position_noise_m
-        active = (np.abs(resid) > delta) & (run & (self.since_start >= cfg.warmup_s))[:, None]
-        if active.any():
-            f = cfg.forgetting
-            phi_a = phi * self._mask  # frozen weights take no part in the update
-            Pphi = np.einsum("Naij,Naj->Nai", self.P, phi_a)
-            m2 = f + np.einsum("Nai,Nai->Na", phi_a, Pphi)
-            gain = Pphi / m2[..., None]
-            e_dz = np.sign(resid) * np.maximum(np.abs(resid) - delta, 0.0)
-            act = active[..., None]
-            self.W = np.where(act, self.W + gain * e_dz[..., None], self.W)
-            newP = (self.P - gain[..., :, None] * Pphi[..., None, :]) / f
-            newP = 0.5 * (newP + np.swapaxes(newP, -1, -2))
-            tr = np.trace(newP, axis1=-2, axis2=-1)
-            scale = np.minimum(1.0, cfg.max_covariance_trace / np.maximum(tr, 1e-300))
-            newP = newP * scale[..., None, None]
-            self.P = np.where(act[..., None], newP, self.P)
-            np.clip(self.W, self._lo, self._hi, out=self.W)
+        active = (np.abs(resid) > delta).any(axis=1) & run & (self.since_start >= cfg.warmup_s)
+        if self.adapt and active.any():
+            self._adapt(active, Phi, resid, delta)
 
-        # 3. the physics-informed model p' = v, v' = gain*u + drag*v + bias, Kalman-corrected by y.
-        u_mean = 0.5 * (prev[:, 3:6] + u)
-        a = self.W[:, :, 1]
+        # 3. The physics-informed model p' = v, v' = gain u + drag v + bias, corrected by y.
+        innov, gated = self._correct(dt, y, 0.5 * (prev[:, 3:6] + u), restart)
+        self.last_in = inputs
+        self.counters.steps += 1
+        return FlightEstimate(vel_ned=self.kf_x[..., 1].copy(), pos_ned=self.kf_x[..., 0].copy(),
+                              weights=self.W.copy(), residual=resid, innovation=innov, rejected=gated,
+                              adapting=active & self.adapt)
+
+    def _adapt(self, active: np.ndarray, Phi: np.ndarray, resid: np.ndarray, delta: float) -> None:
+        """Normalised least squares with forgetting (Lyapunov V = W~' P^-1 W~), dead zone,
+        covariance bound and projection onto the box of physical bounds."""
+        f = self.cfg.forgetting
+        Pa, Phia, ea = self.P[active], Phi[active], resid[active]
+        e_dz = np.sign(ea) * np.maximum(np.abs(ea) - delta, 0.0)
+        PPhiT = np.einsum("Nij,Naj->Nia", Pa, Phia)  # P Phi^T (N, w, 3)
+        S = f * np.eye(3) + np.einsum("Nai,Nib->Nab", Phia, PPhiT)  # normalisation
+        K = np.linalg.solve(S, np.swapaxes(PPhiT, 1, 2))  # (N, 3, w) = S^-1 Phi P
+        K = np.swapaxes(K, 1, 2)  # P Phi^T S^-1 (N, w, 3)
+        Wn = project(self.W[active] + np.einsum("Nia,Na->Ni", K, e_dz), Pa, self._lo, self._hi)
+        Pn = (Pa - np.einsum("Nia,Naj->Nij", K, np.swapaxes(PPhiT, 1, 2))) / f
+        Pn = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+        tr = np.trace(Pn, axis1=1, axis2=2)
+        Pn *= np.minimum(1.0, self.cfg.max_covariance_trace / np.maximum(tr, 1e-300))[:, None, None]
+        self.W[active] = Wn
+        self.P[active] = Pn
+
+    def _correct(self, dt, y, u_mean, restart):
+        """Kalman predict with the learned model (exact in the drag), then update with y (gated)."""
+        cfg = self.cfg
+        gain, a, bias = model_coefficients(self.W, cfg.gravity)
         dtt = dt[:, None]
-        small = np.abs(a * dtt) < 1e-6
-        ea = np.exp(a * dtt)
+        ad = a * dtt
+        small = np.abs(ad) < 1e-6
+        ea = np.exp(ad)
         a_safe = np.where(small, 1.0, a)
-        f1 = np.where(small, dtt * (1 + a * dtt / 2), (ea - 1.0) / a_safe)
-        f2 = np.where(small, dtt ** 2 / 2 * (1 + a * dtt / 3), (ea - 1.0 - a * dtt) / a_safe ** 2)
-        c = self.W[:, :, 0] * u_mean + self.W[:, :, 2]
-        x = self.kf_x
+        f1 = np.where(small, dtt * (1 + ad / 2), (ea - 1.0) / a_safe)
+        f2 = np.where(small, dtt ** 2 / 2 * (1 + ad / 3), (ea - 1.0 - ad) / a_safe ** 2)
+        c = gain * u_mean + bias
+        x, P = self.kf_x, self.kf_P
         p_pred = x[..., 0] + f1 * x[..., 1] + f2 * c
         v_pred = ea * x[..., 1] + f1 * c
-        P = self.kf_P
-        # Phi P Phi^T + Qd with Phi = [[1, f1], [0, ea]].
-        P00 = P[..., 0, 0] + 2 * f1 * P[..., 0, 1] + f1 ** 2 * P[..., 1, 1]
-        P01 = ea * (P[..., 0, 1] + f1 * P[..., 1, 1])
-        P11 = ea ** 2 * P[..., 1, 1]
-        qd = cfg.process_noise
-        P00 = P00 + qd * dtt ** 3 / 3
-        P01 = P01 + qd * dtt ** 2 / 2
-        P11 = P11 + qd * dtt
+        q = cfg.process_noise
+        P00 = P[..., 0, 0] + 2 * f1 * P[..., 0, 1] + f1 ** 2 * P[..., 1, 1] + q * dtt ** 3 / 3
+        P01 = ea * (P[..., 0, 1] + f1 * P[..., 1, 1]) + q * dtt ** 2 / 2
+        P11 = ea ** 2 * P[..., 1, 1] + q * dtt
         R = cfg.position_noise_m ** 2
         S = P00 + R
         innov = y - p_pred
@@ -301,28 +352,20 @@ class FlightObserver:
         self.gated_run = np.where(gated, self.gated_run + 1, 0)
         lost = self.gated_run > cfg.gate_max_consecutive  # the model lost the track: believe y
         gated &= ~lost
-        use = ~gated
-        k0, k1 = P00 / S * use, P01 / S * use
+        k0, k1 = np.where(gated, 0.0, P00 / S), np.where(gated, 0.0, P01 / S)
         new_x = np.stack([p_pred + k0 * innov, v_pred + k1 * innov], axis=-1)
-        newP = np.empty_like(P)
-        newP[..., 0, 0] = P00 - k0 * P00
-        newP[..., 0, 1] = newP[..., 1, 0] = P01 - k0 * P01
-        newP[..., 1, 1] = P11 - k1 * P01
+        new_P = np.empty_like(P)
+        new_P[..., 0, 0] = P00 - k0 * P00
+        new_P[..., 0, 1] = new_P[..., 1, 0] = P01 - k0 * P01
+        new_P[..., 1, 1] = P11 - k1 * P01
         if lost.any():
             new_x[..., 0] = np.where(lost, y, new_x[..., 0])
-            newP[..., 0, 0] = np.where(lost, R, newP[..., 0, 0])
-            newP[..., 0, 1] = newP[..., 1, 0] = np.where(lost, 0.0, newP[..., 0, 1])
-            newP[..., 1, 1] = np.where(lost, cfg.initial_velocity_std ** 2, newP[..., 1, 1])
+            new_P[lost] = np.diag([R, cfg.initial_velocity_std ** 2])
             self.gated_run[lost] = 0
             self.counters.track_resets += int(lost.sum())
-        keep = restart[:, None, None]
-        self.kf_x = np.where(keep, self.kf_x, new_x)
-        self.kf_P = np.where(keep[..., None], self.kf_P, newP)
-        gated &= run[:, None]
-        self.last_in = inputs
-        self.counters.steps += 1
+        keep = restart[:, None]
+        self.kf_x = np.where(keep[..., None], self.kf_x, new_x)
+        self.kf_P = np.where(keep[..., None, None], self.kf_P, new_P)
+        gated &= ~keep
         self.counters.gated += int(gated.sum())
-        return FlightEstimate(
-            vel_ned=self.kf_x[..., 1].copy(), pos_ned=self.kf_x[..., 0].copy(), weights=self.W.copy(),
-            residual=resid, innovation=np.where(run[:, None], innov, 0.0), rejected=gated, adapting=active,
-        )
+        return np.where(keep, 0.0, innov), gated

@@ -1,0 +1,249 @@
+"""A PX4-like multicopter position cascade and the scenario setpoint programs.
+
+Cascade (after PX4's ``PositionControl``): position P (+ velocity feed-forward) -> velocity PID
+with anti-windup (+ acceleration feed-forward) -> acceleration -> thrust vector (tilt limit,
+thrust limits, vertical priority) -> attitude setpoint quaternion + collective thrust. NED
+throughout; the normalised collective thrust is ``|thrust_sp|`` (0..1) as in ATTITUDE_TARGET.
+Plain floats for speed; it acts on the true state (the plant's sensing is modelled separately).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+G = 9.81
+
+PROGRAM_KINDS = ("hover", "waypoints", "figure8", "spiral")
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Gains and limits of the cascade (defaults near PX4's MPC_* parameters)."""
+
+    pos_p_xy: float = 0.95  # MPC_XY_P
+    pos_p_z: float = 1.0  # MPC_Z_P
+    vel_p_xy: float = 1.8  # MPC_XY_VEL_P_ACC
+    vel_i_xy: float = 0.4  # MPC_XY_VEL_I_ACC
+    vel_d_xy: float = 0.2  # MPC_XY_VEL_D_ACC
+    vel_p_z: float = 4.0  # MPC_Z_VEL_P_ACC
+    vel_i_z: float = 2.0  # MPC_Z_VEL_I_ACC
+    vel_d_z: float = 0.0  # MPC_Z_VEL_D_ACC
+    vel_max_xy: float = 5.0  # horizontal speed limit of the velocity setpoint (m/s)
+    vel_max_up: float = 3.0  # MPC_Z_VEL_MAX_UP
+    vel_max_down: float = 1.5  # MPC_Z_VEL_MAX_DN
+    tilt_max_deg: float = 35.0  # MPC_TILTMAX_AIR (45 for aggressive flight)
+    thr_min: float = 0.12  # MPC_THR_MIN
+    thr_max: float = 1.0  # MPC_THR_MAX
+    thr_xy_margin: float = 0.3  # MPC_THR_XY_MARG: horizontal thrust kept when vertical saturates
+    hover_thrust: float = 0.5  # MPC_THR_HOVER: the controller's belief of the hover thrust
+    feedforward: bool = True  # use the program's velocity/acceleration feed-forward
+
+
+@dataclass(frozen=True)
+class ProgramConfig:
+    """Setpoint program of a scenario; which fields matter depends on ``kind``.
+
+    hover: hold ``start_ned``. waypoints: visit ``start_ned + waypoints_ned[i]`` (offsets, m),
+    ``dwell_s`` each, cycling (raw steps, as a PX4 position setpoint jump). figure8: Gerono
+    lemniscate about ``start_ned``, ``x = ax sin s``, ``y = ay sin 2s``, period ``period_s``.
+    spiral: circle of ``radius_m`` starting at ``start_ned``, climbing at ``climb_rate_mps``.
+    Smooth programs ramp their speed in over ``ramp_s`` and feed velocity/acceleration forward.
+    Yaw is ``yaw_deg + yaw_rate_deg_s * t``.
+    """
+
+    kind: str = "hover"
+    start_ned: tuple[float, float, float] = (0.0, 0.0, -10.0)
+    waypoints_ned: tuple[tuple[float, float, float], ...] = ()
+    dwell_s: float = 10.0
+    amplitude_m: tuple[float, float] = (12.0, 8.0)
+    period_s: float = 20.0
+    radius_m: float = 5.0
+    climb_rate_mps: float = 0.5
+    ramp_s: float = 4.0
+    yaw_deg: float = 0.0
+    yaw_rate_deg_s: float = 0.0
+
+
+Setpoint = tuple[float, float, float, float, float, float, float, float, float, float]
+"""(pos n, e, d, vel n, e, d, acc n, e, d, yaw) of a program at one time."""
+
+
+class SetpointProgram:
+    """The setpoint of a ``ProgramConfig`` as a function of time (position, feed-forward, yaw)."""
+
+    def __init__(self, cfg: ProgramConfig) -> None:
+        if cfg.kind not in PROGRAM_KINDS:
+            raise ValueError(f"unknown program kind {cfg.kind!r}; expected one of {PROGRAM_KINDS}")
+        self.cfg = cfg
+        self._omega = 2.0 * math.pi / cfg.period_s
+        self._yaw0 = math.radians(cfg.yaw_deg)
+        self._yaw_rate = math.radians(cfg.yaw_rate_deg_s)
+
+    def _ramp(self, t: float) -> tuple[float, float, float]:
+        """Ramped time sigma(t) and its derivatives: sigma' goes linearly 0 -> 1 over ramp_s."""
+        r = self.cfg.ramp_s
+        if t <= 0.0:
+            return 0.0, 0.0, 0.0
+        if t < r:
+            return t * t / (2.0 * r), t / r, 1.0 / r
+        return t - 0.5 * r, 1.0, 0.0
+
+    def __call__(self, t: float) -> Setpoint:
+        """Setpoint at time ``t`` (s since the start of the scenario)."""
+        c = self.cfg
+        x0, y0, z0 = c.start_ned
+        yaw = self._yaw0 + self._yaw_rate * t
+        kind = c.kind
+        if kind == "hover":
+            return (x0, y0, z0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw)
+        if kind == "waypoints":
+            wps = c.waypoints_ned
+            if not wps:
+                return (x0, y0, z0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw)
+            dx, dy, dz = wps[int(max(t, 0.0) // c.dwell_s) % len(wps)]
+            return (x0 + dx, y0 + dy, z0 + dz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw)
+        sig, dsig, ddsig = self._ramp(t)
+        w = self._omega
+        s = w * sig
+        sd = w * dsig  # ds/dt
+        sdd = w * ddsig
+        if kind == "figure8":
+            ax, ay = c.amplitude_m
+            cs, ss, c2, s2 = math.cos(s), math.sin(s), math.cos(2 * s), math.sin(2 * s)
+            return (
+                x0 + ax * ss, y0 + ay * s2, z0,
+                ax * cs * sd, 2.0 * ay * c2 * sd, 0.0,
+                -ax * ss * sd * sd + ax * cs * sdd, -4.0 * ay * s2 * sd * sd + 2.0 * ay * c2 * sdd, 0.0,
+                yaw,
+            )
+        # spiral
+        rr, cr = c.radius_m, c.climb_rate_mps
+        cs, ss = math.cos(s), math.sin(s)
+        return (
+            x0 + rr * ss, y0 + rr * (1.0 - cs), z0 - cr * sig,
+            rr * cs * sd, rr * ss * sd, -cr * dsig,
+            -rr * ss * sd * sd + rr * cs * sdd, rr * cs * sd * sd + rr * ss * sdd, -cr * ddsig,
+            yaw,
+        )
+
+
+def bodyz_to_quat(bx: float, by: float, bz: float, yaw: float) -> tuple[float, float, float, float]:
+    """Attitude whose body z axis (NED) is (bx, by, bz) with heading ``yaw`` (PX4 bodyzToAttitude)."""
+    n = math.sqrt(bx * bx + by * by + bz * bz)
+    if n < 1e-9:
+        bx, by, bz = 0.0, 0.0, 1.0
+    else:
+        bx, by, bz = bx / n, by / n, bz / n
+    ycx, ycy = -math.sin(yaw), math.cos(yaw)  # desired yaw direction rotated by +90 deg
+    # body_x = y_C x body_z
+    xx, xy, xz = ycy * bz, -ycx * bz, ycx * by - ycy * bx
+    if bz < 0.0:
+        xx, xy, xz = -xx, -xy, -xz
+    n = math.sqrt(xx * xx + xy * xy + xz * xz)
+    if n < 1e-9:
+        xx, xy, xz = 0.0, 0.0, 1.0
+    else:
+        xx, xy, xz = xx / n, xy / n, xz / n
+    # body_y = body_z x body_x
+    yx, yy, yz = by * xz - bz * xy, bz * xx - bx * xz, bx * xy - by * xx
+    # rotation matrix columns (body_x, body_y, body_z) -> quaternion (Shepperd)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = xx, yx, bx, xy, yy, by, xz, yz, bz
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 > r11 and r00 > r22:
+        s = math.sqrt(1.0 + r00 - r11 - r22) * 2.0
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 > r22:
+        s = math.sqrt(1.0 + r11 - r00 - r22) * 2.0
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = math.sqrt(1.0 + r22 - r00 - r11) * 2.0
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    if q[0] < 0.0:
+        q = (-q[0], -q[1], -q[2], -q[3])
+    return q
+
+
+Command = tuple[float, float, float, float, float, float, float, float]
+"""(q_sp w, x, y, z, thrust 0..1, vel_sp n, e, d) output of one controller update."""
+
+
+class PositionController:
+    """PX4-like position -> velocity -> acceleration -> attitude/thrust cascade with state."""
+
+    def __init__(self, params: ControllerParams, dt_s: float) -> None:
+        self.p = params
+        self.dt = dt_s
+        self.int_x = self.int_y = self.int_z = 0.0
+        self._tilt = math.radians(params.tilt_max_deg)
+        self._cos_tilt = math.cos(self._tilt)
+
+    def reset(self) -> None:
+        """Zero the velocity integrators."""
+        self.int_x = self.int_y = self.int_z = 0.0
+
+    def update(self, sp: Setpoint, px: float, py: float, pz: float, vx: float, vy: float, vz: float,
+               ax: float, ay: float, az: float) -> Command:
+        """One cascade update from the setpoint and the state (position, velocity, acceleration)."""
+        p = self.p
+        spx, spy, spz, ffvx, ffvy, ffvz, ffax, ffay, ffaz, yaw = sp
+        if not p.feedforward:
+            ffvx = ffvy = ffvz = ffax = ffay = ffaz = 0.0
+        # position P + velocity feed-forward, then velocity limits
+        vsx = ffvx + p.pos_p_xy * (spx - px)
+        vsy = ffvy + p.pos_p_xy * (spy - py)
+        vsz = ffvz + p.pos_p_z * (spz - pz)
+        nxy = math.hypot(vsx, vsy)
+        if nxy > p.vel_max_xy:
+            f = p.vel_max_xy / nxy
+            vsx, vsy = vsx * f, vsy * f
+        vsz = min(max(vsz, -p.vel_max_up), p.vel_max_down)
+        # velocity PID (D on the measured acceleration) + acceleration feed-forward
+        ex, ey, ez = vsx - vx, vsy - vy, vsz - vz
+        accx = ffax + p.vel_p_xy * ex + self.int_x - p.vel_d_xy * ax
+        accy = ffay + p.vel_p_xy * ey + self.int_y - p.vel_d_xy * ay
+        accz = ffaz + p.vel_p_z * ez + self.int_z - p.vel_d_z * az
+        # acceleration -> thrust vector: body z from the horizontal demand, tilt limited
+        hov = p.hover_thrust
+        bx, by, bz = -accx, -accy, G
+        n = math.sqrt(bx * bx + by * by + bz * bz)
+        bx, by, bz = bx / n, by / n, bz / n
+        if bz < self._cos_tilt:
+            rn = math.hypot(bx, by)
+            st = math.sin(self._tilt)
+            bx, by, bz = st * bx / rn, st * by / rn, self._cos_tilt
+        coll = accz * (hov / G) - hov
+        coll /= bz
+        coll = min(coll, -p.thr_min)
+        tx, ty, tz = bx * coll, by * coll, bz * coll
+        # vertical anti-windup: freeze the z integrator while thrust saturates in that direction
+        if (tz >= -p.thr_min and ez >= 0.0) or (tz <= -p.thr_max and ez <= 0.0):
+            ez = 0.0
+        # vertical priority with a horizontal margin, then horizontal saturation
+        txy = math.hypot(tx, ty)
+        tmax2 = p.thr_max * p.thr_max
+        alloc = min(txy, p.thr_xy_margin)
+        tz = max(tz, -math.sqrt(tmax2 - alloc * alloc))
+        rem = tmax2 - tz * tz
+        txy_max = math.sqrt(rem) if rem > 0.0 else 0.0
+        if txy > txy_max:
+            f = txy_max / txy
+            tx, ty = tx * f, ty * f
+        # tracking anti-windup horizontally (Rundqwist 1990, as PX4)
+        prod_x, prod_y = tx * (G / hov), ty * (G / hov)
+        if accx * accx + accy * accy > prod_x * prod_x + prod_y * prod_y:
+            arw = 2.0 / p.vel_p_xy
+            ex -= arw * (accx - prod_x)
+            ey -= arw * (accy - prod_y)
+        dt = self.dt
+        self.int_x += p.vel_i_xy * ex * dt
+        self.int_y += p.vel_i_xy * ey * dt
+        iz = self.int_z + p.vel_i_z * ez * dt
+        self.int_z = max(-G, min(G, iz))
+        # thrust vector -> attitude setpoint (body z = -thrust direction) + collective thrust
+        thrust = math.sqrt(tx * tx + ty * ty + tz * tz)
+        qw, qx, qy, qz = bodyz_to_quat(-tx, -ty, -tz, yaw)
+        return (qw, qx, qy, qz, thrust, vsx, vsy, vsz)

@@ -1,0 +1,280 @@
+"""Scenarios: what the plant flies, in what weather, seen by which sensors (TOML files).
+
+``load_scenario("figure8")`` reads ``config/scenarios/figure8.toml``; a path to a ``.toml``
+file works too. The file is validated once on load; every error is a ``ScenarioError`` that
+names the offending key and the file. See ``config/scenarios/figure8.toml`` for the layout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .control import PROGRAM_KINDS, ControllerParams, ProgramConfig
+from .dynamics import PlantParams
+from .sensors import SensorConfig
+
+SCENARIO_DIR = Path(__file__).resolve().parents[1] / "config" / "scenarios"
+DEFAULT_SCENARIO = "figure8"
+MODELS = ("nonlinear", "hover_linear")
+
+
+class ScenarioError(ValueError):
+    """A scenario file or value is invalid; the message names the key and the file."""
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Wind (mean + Ornstein-Uhlenbeck gusts) and thrust noise (relative, low-pass)."""
+
+    wind_mean_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m/s, air moving towards +axis
+    gust_std_mps: float = 0.0  # stationary std of the horizontal gust velocity (m/s)
+    gust_tau_s: float = 2.0  # gust correlation time
+    gust_vertical_scale: float = 0.5  # vertical gust std relative to horizontal
+    thrust_noise: float = 0.0  # stationary std of the relative thrust error (fraction)
+    thrust_noise_tau_s: float = 0.05  # correlation time of the thrust error
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One validated scenario; build variants with ``dataclasses.replace`` then ``check_scenario``."""
+
+    name: str
+    description: str = ""
+    duration_s: float = 60.0
+    internal_rate_hz: float = 250.0
+    control_rate_hz: float = 50.0  # position-controller rate; internal_rate_hz / this is an integer
+    model: str = "nonlinear"  # "nonlinear" | "hover_linear"
+    seed: int = 0
+    program: ProgramConfig = field(default_factory=ProgramConfig)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    plant: PlantParams = field(default_factory=PlantParams)
+    disturbances: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    ekf_vel_noise_mps: float = 0.05  # white noise on the EKF-like velocity (streaming path)
+    ekf_vel_lag_s: float = 0.1  # first-order lag of the EKF-like velocity
+    home_lat_deg: float = 47.397742  # PX4 SITL default home
+    home_lon_deg: float = 8.545594
+    home_alt_m: float = 488.0
+    source: str = "<code>"  # the file it came from (for messages)
+
+    @property
+    def drag_per_s(self) -> float:
+        """Linear drag of the plant (1/s)."""
+        return self.plant.drag_per_s
+
+    @property
+    def tilt_limit_deg(self) -> float:
+        """Tilt limit of the position controller (deg)."""
+        return self.controller.tilt_max_deg
+
+
+# (min, max, min_exclusive) per key; keys absent here are only type-checked
+_RANGES: dict[str, tuple[float | None, float | None, bool]] = {
+    "duration_s": (0.0, None, True),
+    "internal_rate_hz": (0.0, 10000.0, True),
+    "control_rate_hz": (0.0, None, True),
+    "seed": (0, None, False),
+    "ekf_vel_noise_mps": (0.0, None, False),
+    "ekf_vel_lag_s": (0.0, None, False),
+    "home_lat_deg": (-90.0, 90.0, False),
+    "home_lon_deg": (-180.0, 180.0, False),
+    "program.dwell_s": (0.0, None, True),
+    "program.period_s": (0.0, None, True),
+    "program.radius_m": (0.0, None, False),
+    "program.ramp_s": (0.0, None, True),
+    "controller.tilt_max_deg": (0.0, 89.0, True),
+    "controller.thr_min": (0.0, 1.0, False),
+    "controller.thr_max": (0.0, 1.0, True),
+    "controller.thr_xy_margin": (0.0, 1.0, False),
+    "controller.hover_thrust": (0.0, 1.0, True),
+    "controller.vel_max_xy": (0.0, None, True),
+    "controller.vel_max_up": (0.0, None, True),
+    "controller.vel_max_down": (0.0, None, True),
+    "controller.vel_p_xy": (0.0, None, True),
+    "plant.mass_kg": (0.0, None, True),
+    "plant.gravity": (0.0, None, True),
+    "plant.hover_thrust": (0.0, 1.0, True),
+    "plant.drag_per_s": (0.0, None, False),
+    "plant.att_tau_s": (0.0, None, True),
+    "plant.max_rate_rp_deg_s": (0.0, None, True),
+    "plant.max_rate_yaw_deg_s": (0.0, None, True),
+    "plant.max_tilt_deg": (0.0, 89.0, True),
+    "disturbances.gust_std_mps": (0.0, None, False),
+    "disturbances.gust_tau_s": (0.0, None, True),
+    "disturbances.gust_vertical_scale": (0.0, None, False),
+    "disturbances.thrust_noise": (0.0, 0.5, False),
+    "disturbances.thrust_noise_tau_s": (0.0, None, True),
+    "sensors.pos_noise_m": (0.0, None, False),
+    "sensors.pos_rate_hz": (0.0, None, True),
+    "sensors.att_noise_rad": (0.0, None, False),
+    "sensors.att_rate_hz": (0.0, None, True),
+    "sensors.thrust_rate_hz": (0.0, None, True),
+    "sensors.latency_s": (0.0, 5.0, False),
+    "sensors.dropout_prob": (0.0, 1.0, False),
+    "sensors.jitter_frac": (0.0, 1.0, False),
+    "sensors.gyro_noise_rad_s": (0.0, None, False),
+}
+
+# TOML table -> (Scenario field, dataclass); [ekf] and [home] map onto flat Scenario fields
+_TABLES = {
+    "program": ProgramConfig,
+    "controller": ControllerParams,
+    "plant": PlantParams,
+    "disturbances": DisturbanceConfig,
+    "sensors": SensorConfig,
+}
+_FLAT_TABLES = {
+    "ekf": {"vel_noise_mps": "ekf_vel_noise_mps", "vel_lag_s": "ekf_vel_lag_s"},
+    "home": {"lat_deg": "home_lat_deg", "lon_deg": "home_lon_deg", "alt_m": "home_alt_m"},
+}
+
+
+def _err(src: str, key: str, msg: str) -> ScenarioError:
+    return ScenarioError(f"{src}: key '{key}': {msg}")
+
+
+def _convert(value: Any, typ: str, key: str, src: str) -> Any:
+    """Check a TOML value against a field's annotated type (as a string) and convert it."""
+    typ = typ.replace(" ", "")
+    if typ == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _err(src, key, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise _err(src, key, f"expected a finite number, got {value!r}")
+        return float(value)
+    if typ == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _err(src, key, f"expected an integer, got {value!r}")
+        return value
+    if typ == "bool":
+        if not isinstance(value, bool):
+            raise _err(src, key, f"expected true or false, got {value!r}")
+        return value
+    if typ == "str":
+        if not isinstance(value, str):
+            raise _err(src, key, f"expected a string, got {value!r}")
+        return value
+    if typ.startswith("tuple[tuple[") and typ.endswith(",...]"):
+        inner = typ[len("tuple["):-len(",...]")]
+        if not isinstance(value, list):
+            raise _err(src, key, f"expected a list, got {value!r}")
+        return tuple(_convert(v, inner, f"{key}[{i}]", src) for i, v in enumerate(value))
+    if typ.startswith("tuple[") and typ.endswith("]"):
+        parts = typ[len("tuple["):-1].split(",")
+        if not isinstance(value, list) or len(value) != len(parts):
+            raise _err(src, key, f"expected a list of {len(parts)} numbers, got {value!r}")
+        return tuple(_convert(v, p, f"{key}[{i}]", src) for i, (v, p) in enumerate(zip(value, parts)))
+    raise _err(src, key, f"unsupported field type {typ}")  # pragma: no cover - programming error
+
+
+def _build(cls: type, table: Any, prefix: str, src: str, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Keyword arguments for dataclass ``cls`` from a TOML table, rejecting unknown keys."""
+    if not isinstance(table, dict):
+        raise _err(src, prefix.rstrip("."), f"expected a table, got {table!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
+    kwargs: dict[str, Any] = {}
+    for key, value in table.items():
+        full = prefix + key
+        if key not in fields:
+            raise _err(src, full, f"unknown key (known: {', '.join(sorted(fields))})")
+        kwargs[key] = _convert(value, str(fields[key].type), full, src)
+    return kwargs
+
+
+_TOML_KEY = {flat: f"{table}.{sub}" for table, subs in _FLAT_TABLES.items() for sub, flat in subs.items()}
+
+
+def _check_range(src: str, key: str, value: Any) -> None:
+    lo, hi, lo_open = _RANGES[key]
+    name = _TOML_KEY.get(key, key)  # report flat fields under their TOML spelling, e.g. home.lat_deg
+    if lo is not None and (value <= lo if lo_open else value < lo):
+        raise _err(src, name, f"must be {'>' if lo_open else '>='} {lo}, got {value!r}")
+    if hi is not None and value > hi:
+        raise _err(src, name, f"must be <= {hi}, got {value!r}")
+
+
+def check_scenario(s: Scenario) -> Scenario:
+    """Validate ranges and cross-field rules of a scenario; raise ``ScenarioError``, else return it."""
+    src = s.source
+    for key in _RANGES:
+        obj: Any = s
+        parts = key.split(".")
+        for part in parts:
+            obj = getattr(obj, part)
+        _check_range(src, key, obj)
+    if s.model not in MODELS:
+        raise _err(src, "model", f"must be one of {MODELS}, got {s.model!r}")
+    if s.program.kind not in PROGRAM_KINDS:
+        raise _err(src, "program.kind", f"must be one of {PROGRAM_KINDS}, got {s.program.kind!r}")
+    if s.program.kind == "waypoints" and not s.program.waypoints_ned:
+        raise _err(src, "program.waypoints_ned", "a waypoints program needs at least one waypoint")
+    ratio = s.internal_rate_hz / s.control_rate_hz
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise _err(src, "control_rate_hz",
+                   f"internal_rate_hz / control_rate_hz must be a positive integer, got {ratio:g}")
+    if s.controller.thr_min >= s.controller.thr_max:
+        raise _err(src, "controller.thr_min", "must be below controller.thr_max")
+    if s.sensors.jitter_frac >= 1.0:
+        raise _err(src, "sensors.jitter_frac", "must be below 1 (samples would reorder)")
+    for key in ("pos_rate_hz", "att_rate_hz", "thrust_rate_hz"):
+        if getattr(s.sensors, key) > s.internal_rate_hz:
+            raise _err(src, f"sensors.{key}", f"must not exceed internal_rate_hz ({s.internal_rate_hz:g})")
+    return s
+
+
+def parse_scenario(data: dict[str, Any], source: str) -> Scenario:
+    """Build and validate a Scenario from a parsed TOML document (``source`` names it in errors)."""
+    top = {f.name: f for f in dataclasses.fields(Scenario)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in _TABLES:
+            kwargs[key] = _TABLES[key](**_build(_TABLES[key], value, key + ".", source))
+        elif key in _FLAT_TABLES:
+            if not isinstance(value, dict):
+                raise _err(source, key, f"expected a table, got {value!r}")
+            for sub, v in value.items():
+                if sub not in _FLAT_TABLES[key]:
+                    known = ", ".join(sorted(_FLAT_TABLES[key]))
+                    raise _err(source, f"{key}.{sub}", f"unknown key (known: {known})")
+                name = _FLAT_TABLES[key][sub]
+                kwargs[name] = _convert(v, str(top[name].type), f"{key}.{sub}", source)
+        elif key in top and key not in _TABLES and key != "source" and not key.startswith(("ekf_", "home_")):
+            kwargs[key] = _convert(value, str(top[key].type), key, source)
+        else:
+            known = sorted([k for k in top if k != "source" and not k.startswith(("ekf_", "home_"))]
+                           + list(_FLAT_TABLES))
+            raise _err(source, key, f"unknown key (known: {', '.join(known)})")
+    if "name" not in kwargs:
+        raise _err(source, "name", "missing (every scenario needs a name)")
+    return check_scenario(Scenario(source=source, **kwargs))
+
+
+def scenario_path(name_or_path: str) -> Path:
+    """The TOML file of a scenario name, or the path itself if it names a file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.is_file():
+        return p
+    return SCENARIO_DIR / f"{name_or_path}.toml"
+
+
+def load_scenario(name_or_path: str = DEFAULT_SCENARIO) -> Scenario:
+    """Read and validate a scenario by name (``config/scenarios/{name}.toml``) or by path."""
+    path = scenario_path(name_or_path)
+    if not path.is_file():
+        known = ", ".join(list_scenarios())
+        raise ScenarioError(f"{path}: no such scenario file (known scenarios: {known})")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: invalid TOML: {e}") from e
+    return parse_scenario(data, str(path))
+
+
+def list_scenarios() -> list[str]:
+    """Names of the bundled scenarios, sorted."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))

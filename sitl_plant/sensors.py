@@ -1,0 +1,189 @@
+"""Sensor models: what the autopilot would report about the plant's true motion.
+
+Two forms share one ``SensorConfig``: ``measure`` samples a whole ``Trajectory`` into arrays
+(benchmarks), ``TickSensor`` senses tick by tick for the streaming path (MAVLink emitter).
+
+Timestamps are report times: a reading stamped ``t`` was taken at ``t - latency_s``. Rates are
+mean rates; ``jitter_frac`` moves each sample uniformly within +-jitter_frac/2 of its period;
+each sample is dropped with probability ``dropout_prob`` (independently, on every stream).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import quat_mul
+from .frames import Measurements, SensedSample, Trajectory
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor streams of the plant; change one setting with ``dataclasses.replace(cfg, ...)``.
+
+    A GPS-like position source is the same model at a lower rate, e.g. ``pos_rate_hz=5``.
+    """
+
+    pos_noise_m: float = 0.05  # white position noise, std per axis (m)
+    pos_rate_hz: float = 50.0  # mean position sample rate
+    att_noise_rad: float = 0.005  # attitude noise: small rotation, std per body axis (rad)
+    att_rate_hz: float = 100.0  # mean attitude sample rate
+    thrust_rate_hz: float = 10.0  # rate of the thrust setpoint stream (ATTITUDE_TARGET)
+    latency_s: float = 0.0  # delay from measurement to report (all streams)
+    dropout_prob: float = 0.0  # probability that one sample is lost (all streams)
+    jitter_frac: float = 0.0  # sample-time jitter as a fraction of the period (0 <= j < 1)
+    gyro_noise_rad_s: float = 0.01  # white noise on the reported body rates (streaming path)
+
+
+def _stamps(rate_hz: float, t0: float, t1: float, latency: float, jitter: float,
+            drop: float, rng: np.random.Generator) -> np.ndarray:
+    """Report times within [t0 + latency, t1]: a jittered grid of period 1/rate, minus dropouts."""
+    period = 1.0 / rate_hz
+    k0 = math.ceil((t0 + latency) / period - 1e-9)
+    k1 = math.floor(t1 / period + 1e-9)
+    n = max(k1 - k0 + 1, 0)
+    t = (k0 + np.arange(n)) * period
+    # always draw, so the streams of one seed do not depend on whether jitter/dropout are on
+    u = rng.uniform(-0.5, 0.5, n)
+    keep = rng.random(n) >= drop
+    t = t + jitter * period * u
+    ok = keep & (t >= t0 + latency) & (t <= t1)
+    return t[ok]
+
+
+def _interp_rows(t_grid: np.ndarray, rows: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Linear interpolation of the columns of ``rows`` (N, C) at times ``t``."""
+    return np.column_stack([np.interp(t, t_grid, rows[:, j]) for j in range(rows.shape[1])])
+
+
+def _small_rotations(rng: np.random.Generator, n: int, std: float) -> np.ndarray:
+    """Quaternions (n, 4) of random small rotations with per-axis std ``std`` (rad)."""
+    v = rng.standard_normal((n, 3)) * std
+    ang = np.linalg.norm(v, axis=1)
+    half = 0.5 * ang
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(ang > 1e-12, np.sin(half) / ang, 0.5)
+    return np.column_stack([np.cos(half), v * k[:, None]])
+
+
+def measure(traj: Trajectory, cfg: SensorConfig, seed: int) -> Measurements:
+    """Sample a trajectory into noisy position/attitude/thrust streams (see module docstring).
+
+    ``pos_true_vel_ned`` is the true velocity at each report time ``pos_t_s`` (what an observer
+    should estimate then). Attitude noise rotates the body frame: q_meas = q * dq. The thrust
+    stream is the setpoint held at the report time minus latency, without noise.
+    """
+    ss = np.random.SeedSequence(seed)
+    r_pos, r_att, r_thr = (np.random.default_rng(s) for s in ss.spawn(3))
+    t = traj.t_s
+    t0, t1 = float(t[0]), float(t[-1])
+    lat = cfg.latency_s
+
+    pt = _stamps(cfg.pos_rate_hz, t0, t1, lat, cfg.jitter_frac, cfg.dropout_prob, r_pos)
+    pos = _interp_rows(t, traj.pos_ned, pt - lat) + r_pos.standard_normal((len(pt), 3)) * cfg.pos_noise_m
+    vel_true = _interp_rows(t, traj.vel_ned, pt)
+
+    at = _stamps(cfg.att_rate_hz, t0, t1, lat, cfg.jitter_frac, cfg.dropout_prob, r_att)
+    q = traj.quat_wxyz
+    # consistent hemisphere between rows, then normalised linear interpolation
+    sign = np.ones(len(q))
+    if len(q) > 1:
+        flips = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0
+        sign[1:] = np.where(np.cumsum(flips) % 2 == 1, -1.0, 1.0)
+    qi = _interp_rows(t, q * sign[:, None], at - lat)
+    qi /= np.linalg.norm(qi, axis=1, keepdims=True)
+    if cfg.att_noise_rad > 0:
+        qi = quat_mul(qi, _small_rotations(r_att, len(at), cfg.att_noise_rad))
+    qi *= np.where(qi[:, :1] < 0, -1.0, 1.0)
+
+    tt = _stamps(cfg.thrust_rate_hz, t0, t1, lat, cfg.jitter_frac, cfg.dropout_prob, r_thr)
+    idx = np.clip(np.searchsorted(t, tt - lat + 1e-12, side="right") - 1, 0, len(t) - 1)
+    thr = traj.thrust_sp[idx]
+    return Measurements(pos_t_s=pt, pos_ned=pos, pos_true_vel_ned=vel_true, att_t_s=at,
+                        att_quat_wxyz=qi, thrust_t_s=tt, thrust_sp=np.asarray(thr, float))
+
+
+class _Stream:
+    """One sensor stream of ``TickSensor``: jittered sample times, dropouts, latency queue."""
+
+    __slots__ = ("period", "jitter", "drop", "latency", "rng", "k", "next_t", "queue", "held")
+
+    def __init__(self, rate_hz: float, cfg: SensorConfig, rng: np.random.Generator) -> None:
+        self.period = 1.0 / rate_hz
+        self.jitter = cfg.jitter_frac
+        self.drop = cfg.dropout_prob
+        self.latency = cfg.latency_s
+        self.rng = rng
+        self.k = 0
+        self.next_t = self._draw_time()
+        self.queue: deque[tuple[float, np.ndarray]] = deque()
+        self.held: np.ndarray | None = None
+
+    def _draw_time(self) -> float:
+        t = self.k * self.period + self.jitter * self.period * (self.rng.random() - 0.5)
+        self.k += 1
+        return t
+
+    def due(self, t: float) -> bool:
+        """True (once per sample) when a measurement is to be taken at time ``t``."""
+        if t + 1e-12 < self.next_t:
+            return False
+        self.next_t = self._draw_time()
+        return self.rng.random() >= self.drop
+
+    def push(self, t: float, value: np.ndarray) -> None:
+        self.queue.append((t + self.latency, value))
+
+    def release(self, t: float) -> bool:
+        """Move readings whose latency has passed into ``held``; True if any arrived."""
+        fresh = False
+        while self.queue and self.queue[0][0] <= t + 1e-12:
+            self.held = self.queue.popleft()[1]
+            fresh = True
+        return fresh
+
+
+class TickSensor:
+    """Per-tick sensing for the streaming path: held readings after latency, EKF-like velocity.
+
+    The velocity stands for EKF2's estimate: the truth through a first-order lag of time
+    constant ``ekf_vel_lag_s`` plus white noise ``ekf_vel_noise_mps`` (never the exact truth).
+    """
+
+    def __init__(self, cfg: SensorConfig, dt_s: float, seed: int | np.random.SeedSequence,
+                 ekf_vel_noise_mps: float = 0.05, ekf_vel_lag_s: float = 0.1) -> None:
+        ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+        r_pos, r_att, r_vel = (np.random.default_rng(s) for s in ss.spawn(3))
+        self.cfg = cfg
+        self._pos = _Stream(cfg.pos_rate_hz, cfg, r_pos)
+        self._att = _Stream(cfg.att_rate_hz, cfg, r_att)
+        self._rng_pos, self._rng_att, self._rng_vel = r_pos, r_att, r_vel
+        self._alpha = 1.0 - math.exp(-dt_s / ekf_vel_lag_s) if ekf_vel_lag_s > 0 else 1.0
+        self._vel_noise = ekf_vel_noise_mps
+        self._vel: np.ndarray | None = None
+
+    def update(self, t_s: float, pos_ned: np.ndarray, vel_ned: np.ndarray, quat_wxyz: np.ndarray,
+               rates_frd: np.ndarray) -> SensedSample:
+        """Sense the true state at ``t_s`` (called once per tick, in time order)."""
+        cfg = self.cfg
+        if self._pos.due(t_s):
+            self._pos.push(t_s, pos_ned + self._rng_pos.standard_normal(3) * cfg.pos_noise_m)
+        if self._att.due(t_s):
+            q = np.asarray(quat_wxyz, float)
+            if cfg.att_noise_rad > 0:
+                q = quat_mul(q, _small_rotations(self._rng_att, 1, cfg.att_noise_rad)[0])
+            self._att.push(t_s, q if q[0] >= 0 else -q)
+        pos_fresh = self._pos.release(t_s)
+        att_fresh = self._att.release(t_s)
+        if self._vel is None:
+            self._vel = np.array(vel_ned, float)
+        else:
+            self._vel = self._vel + self._alpha * (np.asarray(vel_ned, float) - self._vel)
+        vel = self._vel + self._rng_vel.standard_normal(3) * self._vel_noise
+        rates = np.asarray(rates_frd, float) + self._rng_vel.standard_normal(3) * cfg.gyro_noise_rad_s
+        return SensedSample(t_s=t_s, pos_ned=self._pos.held, pos_fresh=pos_fresh,
+                            quat_wxyz=self._att.held, att_fresh=att_fresh, rates_frd=rates,
+                            vel_ekf_ned=vel)

@@ -38,12 +38,12 @@ class FlightConfig:
     """Poles, gains and bounds of the flight observer; defaults documented in config/observer.toml."""
 
     poles: tuple[float, ...] = (-1.0, -1.01)
-    forgetting: float = 0.9995  # RLS forgetting per accepted sample (memory ~ 1/(1-f) samples)
+    forgetting: float = 0.9999  # RLS forgetting per accepted sample (memory ~ 1/(1-f) samples)
     initial_covariance: float = 100.0  # P(0) = this * I over the weights
     max_covariance_trace: float = 1.0e4  # covariance bound: no wind-up without excitation
-    dead_zone_sigma: float = 1.0  # no adaptation while every |residual| < this * position noise
+    dead_zone_sigma: float = 3.0  # no adaptation while every |residual| < this * position noise
     position_noise_m: float = 0.05  # std of the position measurement (R of the correction)
-    process_noise: float = 0.03  # q (m^2/s^3): white acceleration the learned model misses
+    process_noise: float = 0.003  # q (m^2/s^3): white acceleration the learned model misses
     innovation_gate_sigma: float = 6.0  # reject a position whose innovation exceeds this * sqrt(S)
     gate_max_consecutive: int = 10  # after this many rejections in a row, believe y and restart v
     gap_s: float = 1.0  # a longer interval restarts filters and velocity (weights are kept)
@@ -54,6 +54,8 @@ class FlightConfig:
     drag_bounds: tuple[float, float] = (-5.0, 0.0)
     bias_bounds: tuple[float, float] = (-30.0, 30.0)
     initial_velocity_std: float = 2.0  # m/s, velocity uncertainty at a (re)start
+    disturbance_std: float = 0.1  # m/s^2, std of the acceleration the model cannot know (gusts)
+    disturbance_tau_s: float = 2.0  # its correlation time
 
     def __post_init__(self) -> None:
         poles = np.asarray(self.poles, dtype=complex)
@@ -66,10 +68,10 @@ class FlightConfig:
         if not 0.9 < self.forgetting <= 1.0:
             raise ValueError(f"forgetting: must be in (0.9, 1], got {self.forgetting}")
         for name in ("initial_covariance", "max_covariance_trace", "position_noise_m", "process_noise",
-                     "gap_s", "innovation_gate_sigma", "initial_velocity_std", "gravity"):
+                     "gap_s", "innovation_gate_sigma", "initial_velocity_std", "gravity", "disturbance_tau_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
-        for name in ("dead_zone_sigma", "warmup_s"):
+        for name in ("dead_zone_sigma", "warmup_s", "disturbance_std"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not self.gate_max_consecutive >= 1:
@@ -213,7 +215,10 @@ class FlightObserver:
         self.disc = ModalDiscretisation(self.cfg.poles)
         self.n = self.disc.lam.size
         self.counters = FlightCounters()
+        self.process_noise = self.cfg.process_noise  # scalar, or (N, 1) for a grid over runs
         self._lo, self._hi = self.cfg.bounds()
+        c = self.cfg
+        self._P0 = np.diag([c.position_noise_m ** 2, c.initial_velocity_std ** 2, c.disturbance_std ** 2 + 1e-12])
         self.reset(weights=True)
 
     def reset(self, weights: bool = False) -> None:
@@ -221,8 +226,8 @@ class FlightObserver:
         N, n = self.N, self.n
         self.chi = np.zeros((N, N_CHANNELS, n))
         self.last_in = np.zeros((N, N_CHANNELS))
-        self.kf_x = np.zeros((N, 3, 2))
-        self.kf_P = np.zeros((N, 3, 2, 2))
+        self.kf_x = np.zeros((N, 3, 3))
+        self.kf_P = np.zeros((N, 3, 3, 3))
         self.started = np.zeros(N, dtype=bool)
         self.since_start = np.zeros(N)
         self.gated_run = np.zeros((N, 3), dtype=np.int64)
@@ -240,9 +245,9 @@ class FlightObserver:
         rest[:, :, 0] = inputs[mask] / self.disc.l[0]  # rest of chi' = A chi + B c is chi = (c / l0) e1
         self.chi[mask] = rest
         self.last_in[mask] = inputs[mask]
+        self.kf_x[mask] = 0.0
         self.kf_x[mask, :, 0] = y[mask]
-        self.kf_x[mask, :, 1] = 0.0
-        self.kf_P[mask] = np.diag([self.cfg.position_noise_m ** 2, self.cfg.initial_velocity_std ** 2])
+        self.kf_P[mask] = self._P0
         self.started[mask] = True
         self.since_start[mask] = 0.0
         self.gated_run[mask] = 0
@@ -327,7 +332,12 @@ class FlightObserver:
         self.P[active] = Pn
 
     def _correct(self, dt, y, u_mean, restart):
-        """Kalman predict with the learned model (exact in the drag), then update with y (gated)."""
+        """Kalman predict with the learned model, then update with y (gated).
+
+        State per axis [p, v, d]: p' = v, v' = gain u + drag v + bias + d, where d is the
+        acceleration the model cannot know (gusts), a first-order Gauss-Markov process. The
+        transition is exact in the drag for p and v; d enters as a held acceleration.
+        """
         cfg = self.cfg
         gain, a, bias = model_coefficients(self.W, cfg.gravity)
         dtt = dt[:, None]
@@ -337,30 +347,39 @@ class FlightObserver:
         a_safe = np.where(small, 1.0, a)
         f1 = np.where(small, dtt * (1 + ad / 2), (ea - 1.0) / a_safe)
         f2 = np.where(small, dtt ** 2 / 2 * (1 + ad / 3), (ea - 1.0 - ad) / a_safe ** 2)
+        ed = np.exp(-dtt / cfg.disturbance_tau_s)
+        Nn = self.N
+        F = np.zeros((Nn, 3, 3, 3))
+        F[..., 0, 0] = 1.0
+        F[..., 0, 1], F[..., 0, 2] = f1, f2
+        F[..., 1, 1], F[..., 1, 2] = ea, f1
+        F[..., 2, 2] = ed
         c = gain * u_mean + bias
         x, P = self.kf_x, self.kf_P
-        p_pred = x[..., 0] + f1 * x[..., 1] + f2 * c
-        v_pred = ea * x[..., 1] + f1 * c
-        q = cfg.process_noise
-        P00 = P[..., 0, 0] + 2 * f1 * P[..., 0, 1] + f1 ** 2 * P[..., 1, 1] + q * dtt ** 3 / 3
-        P01 = ea * (P[..., 0, 1] + f1 * P[..., 1, 1]) + q * dtt ** 2 / 2
-        P11 = ea ** 2 * P[..., 1, 1] + q * dtt
+        x_pred = np.einsum("Naij,Naj->Nai", F, x)
+        x_pred[..., 0] += f2 * c
+        x_pred[..., 1] += f1 * c
+        q = self.process_noise
+        Qd = np.zeros_like(P)
+        Qd[..., 0, 0] = q * dtt ** 3 / 3
+        Qd[..., 0, 1] = Qd[..., 1, 0] = q * dtt ** 2 / 2
+        Qd[..., 1, 1] = q * dtt
+        Qd[..., 2, 2] = cfg.disturbance_std ** 2 * (1.0 - ed ** 2)
+        P_pred = np.einsum("Naij,Najk,Nalk->Nail", F, P, F) + Qd
         R = cfg.position_noise_m ** 2
-        S = P00 + R
-        innov = y - p_pred
+        S = P_pred[..., 0, 0] + R
+        innov = y - x_pred[..., 0]
         gated = np.abs(innov) > cfg.innovation_gate_sigma * np.sqrt(S)
         self.gated_run = np.where(gated, self.gated_run + 1, 0)
         lost = self.gated_run > cfg.gate_max_consecutive  # the model lost the track: believe y
         gated &= ~lost
-        k0, k1 = np.where(gated, 0.0, P00 / S), np.where(gated, 0.0, P01 / S)
-        new_x = np.stack([p_pred + k0 * innov, v_pred + k1 * innov], axis=-1)
-        new_P = np.empty_like(P)
-        new_P[..., 0, 0] = P00 - k0 * P00
-        new_P[..., 0, 1] = new_P[..., 1, 0] = P01 - k0 * P01
-        new_P[..., 1, 1] = P11 - k1 * P01
+        K = np.where(gated[..., None], 0.0, P_pred[..., :, 0] / S[..., None])  # (N, 3, 3)
+        new_x = x_pred + K * innov[..., None]
+        new_P = P_pred - K[..., :, None] * P_pred[..., None, 0, :]
+        new_P = 0.5 * (new_P + np.swapaxes(new_P, -1, -2))
         if lost.any():
             new_x[..., 0] = np.where(lost, y, new_x[..., 0])
-            new_P[lost] = np.diag([R, cfg.initial_velocity_std ** 2])
+            new_P[lost] = self._P0
             self.gated_run[lost] = 0
             self.counters.track_resets += int(lost.sum())
         keep = restart[:, None]

@@ -1,0 +1,1 @@
+"""Benchmarks (``scripts/bench``): accuracy against truth, and speed."""

@@ -1,0 +1,60 @@
+"""``python -m service.bench {accuracy,speed}``: print benchmark figures (see docs/BENCHMARKS.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from ..cli import OneLineParser, positive_float
+
+
+def _progress(done: int, total: int) -> None:
+    if sys.stderr.isatty():
+        print(f"\r  {done}/{total} scenario x case jobs done", end="" if done < total else "\n", file=sys.stderr)
+
+
+def cmd_accuracy(args) -> int:
+    from .accuracy import format_table, json_rows, run_all
+
+    t0 = time.perf_counter()
+    rows = run_all(args.scenarios, args.cases, seeds=args.seeds, duration_s=args.duration, jobs=args.jobs,
+                   progress=_progress)
+    print(format_table(rows))
+    print(f"\n{len(rows)} rows; {args.seeds} seeds; RMSE after the first 20 s; ratios to the tuned "
+          f"constant-velocity KF and to the oracle KF; ran in {time.perf_counter() - t0:.0f} s")
+    if args.json:
+        print(json.dumps(json_rows(rows)))
+    return 0
+
+
+def cmd_speed(args) -> int:
+    from .speed import run_speed
+
+    run_speed(steps=args.steps, batch=args.batch)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = OneLineParser(prog="scripts/bench", description="Benchmarks of pi-observer; figures go into docs/BENCHMARKS.md.")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="BENCH")
+    a = sub.add_parser("accuracy", help="velocity RMSE of every estimator on the plant's scenarios")
+    a.add_argument("--seeds", type=int, default=5, help="seeds per scenario (default 5)")
+    a.add_argument("--scenarios", nargs="+", default=None, help="scenario names (default: all)")
+    a.add_argument("--cases", nargs="+", default=None,
+                   help="sensor cases: noise-0.02 noise-0.05 noise-0.2 gps-10hz dropout-5pct (default: all)")
+    a.add_argument("--duration", type=positive_float, default=None, help="cut every scenario to this many seconds")
+    a.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    a.add_argument("--json", action="store_true", help="print a JSON array as the last line")
+    a.set_defaults(func=cmd_accuracy)
+    s = sub.add_parser("speed", help="observer steps per second, single and batched, and baselines per step")
+    s.add_argument("--steps", type=int, default=3000, help="steps timed per figure (default 3000)")
+    s.add_argument("--batch", type=int, default=1000, help="runs in the batched figure (default 1000)")
+    s.set_defaults(func=cmd_speed)
+    args = p.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

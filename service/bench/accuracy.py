@@ -1,0 +1,248 @@
+"""Accuracy benchmark: every estimator on the plant's scenarios, velocity RMSE against truth.
+
+Uses the plant's dynamics core directly (no network). For each scenario and seed the plant
+flies once; each sensor case samples that flight; every estimator sees the same samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sitl_plant.scenario import Scenario, list_scenarios, load_scenario
+from sitl_plant.sensors import measure
+from sitl_plant.sim import simulate
+
+from ..observer.baselines import (
+    ConstantVelocityKF,
+    FiniteDifference,
+    PaperQuadcopter,
+    oracle_kf,
+    savgol_velocity,
+    true_weights,
+)
+from ..observer.flight import FlightConfig, FlightObserver
+from ..studies.paper_studies import settle_time
+
+WINDOW_S = 20.0  # convergence window excluded from the scores
+Q_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # m^2/s^3, for the tuned baselines
+ESTIMATORS = ("flight", "paper", "fd", "kf_cv", "kf_oracle", "savgol")
+STEADY = ("hover_gusts", "quiet_hover", "figure8")  # scenarios whose model does not change
+
+
+@dataclass(frozen=True)
+class Case:
+    """One sensor setting: position noise, position rate, dropout probability."""
+
+    name: str
+    noise_m: float
+    rate_hz: float
+    dropout: float = 0.0
+
+
+CASES = (
+    Case("noise-0.02", 0.02, 50.0),
+    Case("noise-0.05", 0.05, 50.0),
+    Case("noise-0.2", 0.2, 50.0),
+    Case("gps-10hz", 0.05, 10.0),
+    Case("dropout-5pct", 0.05, 50.0, 0.05),
+)
+
+
+@dataclass
+class Streams:
+    """Samples of S seeds in lockstep (K samples each; seeds with dropouts are cut to the shortest)."""
+
+    t: np.ndarray  # (S, K)
+    pos: np.ndarray  # (S, K, 3)
+    quat: np.ndarray  # (S, K, 4) attitude held at each position time
+    thrust: np.ndarray  # (S, K)
+    vel_true: np.ndarray  # (S, K, 3)
+
+
+def held(t_src: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The latest value of a stream at each time t (sample and hold; the first one before it starts)."""
+    idx = np.searchsorted(t_src, t, side="right") - 1
+    return values[np.clip(idx, 0, len(values) - 1)]
+
+
+def prepare(scenario: Scenario, seeds: list[int], case: Case, duration_s: float | None = None) -> Streams:
+    """Fly the scenario once per seed and sample it with the case's sensors."""
+    cfg = dataclasses.replace(scenario.sensors, pos_noise_m=case.noise_m, pos_rate_hz=case.rate_hz,
+                              dropout_prob=case.dropout)
+    runs = []
+    for seed in seeds:
+        traj = simulate(scenario, seed=seed, duration_s=duration_s)
+        m = measure(traj, cfg, seed=seed + 1000)
+        runs.append((m.pos_t_s, m.pos_ned, held(m.att_t_s, m.att_quat_wxyz, m.pos_t_s),
+                     held(m.thrust_t_s, m.thrust_sp, m.pos_t_s), m.pos_true_vel_ned))
+    K = min(len(r[0]) for r in runs)
+    return Streams(*(np.stack([r[i][:K] for r in runs]) for i in range(5)))
+
+
+def run_causal(est, s: Streams, repeat: int = 1, record_weights: bool = False):
+    """Step a batched estimator over the streams (each seed repeated ``repeat`` times, seed-major)."""
+    S, K = s.t.shape
+    rep = lambda a: np.repeat(a, repeat, axis=0)  # noqa: E731
+    t, pos, quat, thrust = rep(s.t), rep(s.pos), rep(s.quat), rep(s.thrust)
+    vel = np.zeros((S * repeat, K, 3))
+    W = None
+    dt = np.concatenate([np.full((S * repeat, 1), np.median(np.diff(s.t[0]))), np.diff(t, axis=1)], axis=1)
+    for k in range(K):
+        out = est.step(dt[:, k], pos[:, k], quat[:, k], thrust[:, k])
+        vel[:, k] = out.vel_ned
+        if record_weights:
+            if W is None:
+                W = np.zeros((S * repeat, K, out.weights.shape[1]))
+            W[:, k] = out.weights
+    return vel, W
+
+
+def scores(t: np.ndarray, vel: np.ndarray, vel_true: np.ndarray) -> dict:
+    """RMSE per axis and overall (3-axis norm), and the largest error, after the window."""
+    sel = t > WINDOW_S
+    err = vel[..., sel, :] - vel_true[..., sel, :]
+    return {
+        "rmse_axis": np.sqrt(np.mean(err ** 2, axis=-2)),  # (..., 3)
+        "rmse": np.sqrt(np.mean(np.sum(err ** 2, axis=-1), axis=-1)),  # (...)
+        "max_err": np.max(np.linalg.norm(err, axis=-1), axis=-1),
+    }
+
+
+def weight_figures(t: np.ndarray, W: np.ndarray) -> dict:
+    """Convergence time (10 s window, 1 %), max |W|, and the largest 10-s relative change after the window."""
+    conv = [settle_time(t[i], W[i], window_s=10.0, tol=0.01) for i in range(W.shape[0])]
+    lag = int(round(10.0 / np.median(np.diff(t[0]))))
+    after = t[0, lag:] > WINDOW_S + 10.0
+    change = np.linalg.norm(W[:, lag:] - W[:, :-lag], axis=-1) / np.maximum(np.linalg.norm(W[:, lag:], axis=-1), 1e-12)
+    return {
+        "converge_s": None if any(c is None for c in conv) else float(np.mean(conv)),
+        "max_abs_w": float(np.max(np.abs(W))),
+        "w_change_10s": float(np.max(change[:, after])) if after.any() else None,
+        "finite": bool(np.isfinite(W).all()),
+    }
+
+
+def evaluate(scenario_name: str, case: Case, seeds: list[int], duration_s: float | None = None,
+             flight_config: FlightConfig | None = None) -> list[dict]:
+    """All estimators on one scenario and case; one result dict per estimator."""
+    sc = load_scenario(scenario_name)
+    s = prepare(sc, seeds, case, duration_s)
+    S = len(seeds)
+    base = flight_config or FlightConfig()
+    fcfg = dataclasses.replace(base, position_noise_m=case.noise_m)
+    G = len(Q_GRID)
+    q_rows = np.tile(np.asarray(Q_GRID), S)
+    rows: dict[str, dict] = {}
+
+    vel, W = run_causal(FlightObserver(fcfg, batch=S), s, record_weights=True)
+    sc_f = scores(s.t[0], vel, s.vel_true)
+    rows["flight"] = {"per_seed": sc_f, **weight_figures(s.t, W), "final_weights": W[:, -1].mean(axis=0).round(4).tolist()}
+
+    def tuned(est_factory) -> dict:
+        v, _ = run_causal(est_factory(), s, repeat=G)
+        sc_g = scores(s.t[0], v.reshape(S, G, *v.shape[1:]), s.vel_true[:, None])
+        mean = sc_g["rmse"].mean(axis=0)
+        best = int(np.argmin(mean))
+        return {"per_seed": {k: val[:, best] for k, val in sc_g.items()}, "q": Q_GRID[best],
+                "grid_rmse": dict(zip(Q_GRID, mean.round(4).tolist()))}
+
+    rows["kf_cv"] = tuned(lambda: ConstantVelocityKF(q_rows, case.noise_m, batch=S * G))
+    W_true = true_weights(sc.plant.hover_thrust, sc.plant.drag_per_s, sc.disturbances.wind_mean_ned, sc.plant.gravity)
+    rows["kf_oracle"] = tuned(lambda: oracle_kf(W_true, q_rows, case.noise_m, batch=S * G, config=fcfg))
+    rows["kf_oracle"]["true_weights"] = W_true.round(4).tolist()
+
+    v_fd, _ = run_causal(FiniteDifference(batch=S), s)
+    rows["fd"] = {"per_seed": scores(s.t[0], v_fd, s.vel_true)}
+    v_sg = np.stack([savgol_velocity(s.t[i], s.pos[i]) for i in range(S)])
+    rows["savgol"] = {"per_seed": scores(s.t[0], v_sg, s.vel_true)}
+
+    v_p, w_max = np.zeros_like(vel), 0.0
+    for i in range(S):
+        one = Streams(s.t[i:i + 1], s.pos[i:i + 1], s.quat[i:i + 1], s.thrust[i:i + 1], s.vel_true[i:i + 1])
+        paper = PaperQuadcopter()
+        v_p[i:i + 1], _ = run_causal(paper, one)
+        w_max = max(w_max, float(np.max(np.abs(paper.weights))))
+    rows["paper"] = {"per_seed": scores(s.t[0], v_p, s.vel_true), "max_abs_w": w_max}
+
+    cv = float(rows["kf_cv"]["per_seed"]["rmse"].mean())
+    orc = float(rows["kf_oracle"]["per_seed"]["rmse"].mean())
+    out = []
+    for name in ESTIMATORS:
+        r = rows[name]
+        ps = r.pop("per_seed")
+        rmse = float(ps["rmse"].mean())
+        axis = ps["rmse_axis"].mean(axis=0)
+        out.append({
+            "scenario": scenario_name, "case": case.name, "noise_m": case.noise_m, "rate_hz": case.rate_hz,
+            "dropout": case.dropout, "estimator": name, "seeds": S,
+            "rmse_mps": rmse, "rmse_n_mps": float(axis[0]), "rmse_e_mps": float(axis[1]), "rmse_d_mps": float(axis[2]),
+            "ratio_to_kf_cv": rmse / cv, "ratio_to_oracle": rmse / orc,
+            "max_err_mps": float(ps["max_err"].max()),
+            "converge_s": r.pop("converge_s", None), "max_abs_w": r.pop("max_abs_w", None), **r,
+        })
+    return out
+
+
+def _job(args):
+    return evaluate(*args)
+
+
+def run_all(scenarios=None, cases=None, seeds=5, duration_s=None, jobs: int = 2, progress=None) -> list[dict]:
+    """Every (scenario, case) pair, on a process pool; returns the rows in a stable order."""
+    scenarios = list(scenarios or list_scenarios())
+    cases = [c for c in CASES if cases is None or c.name in cases]
+    work = [(sc, c, list(range(seeds)), duration_s) for sc in scenarios for c in cases]
+    results = []
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for i, rows in enumerate(pool.map(_job, work)):
+                results.extend(rows)
+                if progress:
+                    progress(i + 1, len(work))
+    else:
+        for i, w in enumerate(work):
+            results.extend(_job(w))
+            if progress:
+                progress(i + 1, len(work))
+    return results
+
+
+def format_table(rows: list[dict]) -> str:
+    """One table: RMSE per axis and overall, ratios, convergence, max |W|."""
+    head = (f"{'scenario':<15}{'case':<14}{'estimator':<11}{'rmse_n':>8}{'rmse_e':>8}{'rmse_d':>8}{'rmse':>8}"
+            f"{'/kf_cv':>8}{'/oracle':>8}{'max_err':>8}{'conv_s':>8}{'max|W|':>9}  notes")
+    lines = [head, "-" * len(head)]
+    last = None
+    for r in rows:
+        key = (r["scenario"], r["case"])
+        if last is not None and key != last:
+            lines.append("")
+        last = key
+        conv = "-" if r["converge_s"] is None else f"{r['converge_s']:.1f}"
+        if r["estimator"] == "flight" and r["converge_s"] is None:
+            conv = "never"
+        wmax = "-" if r["max_abs_w"] is None else f"{r['max_abs_w']:.3g}"
+        note = f"q={r['q']:g}" if "q" in r else ""
+        if r.get("w_change_10s") is not None:
+            note += f"dW/10s={100 * r['w_change_10s']:.2f}%"
+        lines.append(f"{r['scenario']:<15}{r['case']:<14}{r['estimator']:<11}{r['rmse_n_mps']:8.3f}{r['rmse_e_mps']:8.3f}"
+                     f"{r['rmse_d_mps']:8.3f}{r['rmse_mps']:8.3f}{r['ratio_to_kf_cv']:8.2f}{r['ratio_to_oracle']:8.2f}"
+                     f"{r['max_err_mps']:8.2f}{conv:>8}{wmax:>9}  {note}")
+    return "\n".join(lines)
+
+
+def json_rows(rows: list[dict]) -> list[dict]:
+    """The --json form: the keys the issue names, plus the rest, with NaN as null."""
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        return v
+    return [{k: clean(v) for k, v in r.items()} for r in rows]

@@ -1,0 +1,32 @@
+"""The one interface every sink implements. A sink never stops estimation: an I/O failure is
+logged (once per kind) and counted, and the sink keeps accepting calls."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from ..estimator import Estimate, EstimateColumns
+from ..samples import GroundTruth
+
+
+class Sink(Protocol):
+    """Receives the estimation loop's output."""
+
+    def estimate(self, est: Estimate, wall_s: float) -> None:
+        """One live estimate (``wall_s``: the receiver's wall clock, time.time())."""
+
+    def truth(self, gt: GroundTruth) -> None:
+        """A simulator-truth sample, when the source has one."""
+
+    def event(self, text: str, level: str = "info", t_s: float | None = None) -> None:
+        """Something that happened (link lost, reboot, reset...), for the user's event log."""
+
+    def close(self) -> None:
+        """Flush and release; safe to call twice."""
+
+
+class BatchSink(Protocol):
+    """A sink that can also take a whole run at once (replay's fast path)."""
+
+    def columns(self, cols: EstimateColumns, truth_t, truth_vel) -> None:
+        """All estimates of a run as columns, with the truth stream (arrays, may be empty)."""

@@ -178,10 +178,10 @@ class Estimator:
             v = self.paper.step(dt, s.pos_ned).vel_ned[0]
         except ValueError:
             return None, None
-        W = self.paper.weights
+        W = self.paper.weights[0]
         if not (np.isfinite(v).all() and np.isfinite(W).all()):
             self.counts["paper observer diverged (restarted)"] += 1
             self.paper = PaperQuadcopter()
             v = self.paper.step(dt, s.pos_ned).vel_ned[0]
-            W = self.paper.weights
+            W = self.paper.weights[0]
         return v, W

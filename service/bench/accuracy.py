@@ -160,13 +160,16 @@ def evaluate(scenario_name: str, case: Case, seeds: list[int], duration_s: float
     v_sg = np.stack([savgol_velocity(s.t[i], s.pos[i]) for i in range(S)])
     rows["savgol"] = {"per_seed": scores(s.t[0], v_sg, s.vel_true)}
 
-    v_p, w_max = np.zeros_like(vel), 0.0
+    v_p, w_max, diverged = np.zeros_like(vel), 0.0, []
     for i in range(S):
         one = Streams(s.t[i:i + 1], s.pos[i:i + 1], s.quat[i:i + 1], s.thrust[i:i + 1], s.vel_true[i:i + 1])
-        paper = PaperQuadcopter()
-        v_p[i:i + 1], _ = run_causal(paper, one)
-        w_max = max(w_max, float(np.max(np.abs(paper.weights))))
-    rows["paper"] = {"per_seed": scores(s.t[0], v_p, s.vel_true), "max_abs_w": w_max}
+        v_p[i:i + 1], Wp = run_causal(PaperQuadcopter(), one, record_weights=True)
+        bad = ~np.isfinite(Wp[0]).all(axis=1)
+        if bad.any():
+            diverged.append(float(s.t[i, np.argmax(bad)] - s.t[i, 0]))
+        w_max = max(w_max, float(np.nanmax(np.abs(Wp[0][~bad]))) if (~bad).any() else 0.0)
+    rows["paper"] = {"per_seed": scores(s.t[0], v_p, s.vel_true), "max_abs_w": w_max,
+                     "diverged_after_s": max(diverged) if diverged else None}
 
     cv = float(rows["kf_cv"]["per_seed"]["rmse"].mean())
     orc = float(rows["kf_oracle"]["per_seed"]["rmse"].mean())
@@ -229,6 +232,8 @@ def format_table(rows: list[dict]) -> str:
             conv = "never"
         wmax = "-" if r["max_abs_w"] is None else f"{r['max_abs_w']:.3g}"
         note = f"q={r['q']:g}" if "q" in r else ""
+        if r.get("diverged_after_s") is not None:
+            note += f"diverged (non-finite) within {r['diverged_after_s']:.2f} s"
         if r.get("w_change_10s") is not None:
             note += f"dW/10s={100 * r['w_change_10s']:.2f}%"
         lines.append(f"{r['scenario']:<15}{r['case']:<14}{r['estimator']:<11}{r['rmse_n_mps']:8.3f}{r['rmse_e_mps']:8.3f}"

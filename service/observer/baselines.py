@@ -40,6 +40,13 @@ def _check(dt, pos, N):
     return dt, y
 
 
+@dataclass
+class PaperEstimate(VelocityEstimate):
+    """The paper observer's velocity and its 108 weights (N, 108)."""
+
+    weights: np.ndarray
+
+
 class FiniteDifference:
     """v = (y_k - y_{k-1}) / dt: what a user gets by differentiating positions."""
 
@@ -127,18 +134,18 @@ class PaperQuadcopter:
         with np.errstate(all="ignore"):  # it diverges at telemetry rates: the caller sees non-finite values
             return self._step(float(dt[0]), y[0])
 
-    def _step(self, dt: float, y: np.ndarray) -> VelocityEstimate:
+    def _step(self, dt: float, y: np.ndarray) -> "PaperEstimate":
         if self.obs is None:
             H = np.hstack([np.eye(3), np.zeros((3, 3))])
             self.obs = PaperObserver(H, self.poles, self.Gamma, z0=np.concatenate([y, np.zeros(3)]))
         else:
             self.obs.step(y, dt)
-        return VelocityEstimate(self.obs.z[3:6][None, :].copy())
+        return PaperEstimate(self.obs.z[3:6][None, :].copy(), self.weights.copy())
 
     @property
     def weights(self) -> np.ndarray:
-        """The 108 weights vec(Q_hat)."""
-        return self.obs.W_hat if self.obs is not None else np.zeros(108)
+        """The 108 weights vec(Q_hat) (N, 108), as FlightEstimate.weights is (N, 6)."""
+        return (self.obs.W_hat if self.obs is not None else np.zeros(108))[None, :]
 
 
 def savgol_velocity(t_s: np.ndarray, pos_ned: np.ndarray, window_s: float = 1.0, polyorder: int = 3) -> np.ndarray:

@@ -123,8 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_reproduce(sub)
-    # run (issue 5) registers here
-    # replay (issue 6) registers here
+    from .run_cli import add_run_command; add_run_command(sub)  # run (issue 5)
+    from .replay.cli import add_replay_command; add_replay_command(sub)  # replay (issue 6)
     return parser
 
 

@@ -52,6 +52,12 @@ def main(argv=None) -> int:
     s.add_argument("--steps", type=int, default=3000, help="steps timed per figure (default 3000)")
     s.add_argument("--batch", type=int, default=1000, help="runs in the batched figure (default 1000)")
     s.set_defaults(func=cmd_speed)
+    from .replay import cmd_replay_bench
+
+    r = sub.add_parser("replay", help="replay of a 200k-message plant tlog vs a pymavlink recv_match() loop")
+    r.add_argument("--messages", type=int, default=200_000, help="frames in the benchmark tlog (default 200000)")
+    r.add_argument("--json", action="store_true", help="print the figures as one JSON line, last")
+    r.set_defaults(func=cmd_replay_bench)
     args = p.parse_args(argv)
     return args.func(args)
 

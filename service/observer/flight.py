@@ -285,28 +285,35 @@ class FlightObserver:
             self._start(restart, y, inputs)
         run = ~restart
 
-        # 1. The filter bank (9) on every channel, first-order hold between samples.
-        Ad, G0, G1 = self.disc(dt)
+        # 1. The physics-informed model p' = v, v' = gain u + drag v + bias + d, corrected by y;
+        #    a position the innovation gate rejects is replaced by the prediction downstream.
         prev = self.last_in
+        innov, gated, p_pred = self._correct(dt, y, 0.5 * (prev[:, 3:6] + u), restart)
+        if gated.any():
+            y = np.where(gated, p_pred, y)
+            inputs = inputs.copy()
+            inputs[:, 0:3] = y
+
+        # 2. The filter bank (9) on every channel, first-order hold between samples.
+        Ad, G0, G1 = self.disc(dt)
         chi = (np.einsum("Nij,Ncj->Nci", Ad, self.chi) + prev[:, :, None] * G0[:, None, :]
                + (inputs - prev)[:, :, None] * G1[:, None, :])
         chi[restart] = self.chi[restart]
         self.chi = chi
         self.since_start[run] += dt[run]
 
-        # 2. The regression: s^n/P y = W . Phi, with the declared gravity moved to the left side.
+        # 3. The regression s^n/P y = W . Phi (declared gravity moved to the left side), and the
+        #    update law; no adaptation on a step with a rejected position.
         chi_y, chi_u, chi_1 = chi[:, 0:3, :], chi[:, 3:6, :], chi[:, 6, n - 2]
         zeta = y - np.einsum("Naj,j->Na", chi_y, self.disc.l)
         zeta[:, 2] -= cfg.gravity * chi_1
         Phi = regression_matrix(chi_u[:, :, n - 2], chi_y[:, :, n - 1], chi_1)
         resid = zeta - np.einsum("Naw,Nw->Na", Phi, self.W)
         delta = cfg.dead_zone_sigma * cfg.position_noise_m
-        active = (np.abs(resid) > delta).any(axis=1) & run & (self.since_start >= cfg.warmup_s)
+        active = (np.abs(resid) > delta).any(axis=1) & run & (self.since_start >= cfg.warmup_s) & ~gated.any(axis=1)
         if self.adapt and active.any():
             self._adapt(active, Phi, resid, delta)
 
-        # 3. The physics-informed model p' = v, v' = gain u + drag v + bias, corrected by y.
-        innov, gated = self._correct(dt, y, 0.5 * (prev[:, 3:6] + u), restart)
         self.last_in = inputs
         self.counters.steps += 1
         return FlightEstimate(vel_ned=self.kf_x[..., 1].copy(), pos_ned=self.kf_x[..., 0].copy(),
@@ -332,7 +339,8 @@ class FlightObserver:
         self.P[active] = Pn
 
     def _correct(self, dt, y, u_mean, restart):
-        """Kalman predict with the learned model, then update with y (gated).
+        """Kalman predict with the learned model, then update with y (gated); returns the
+        innovation, the gate's verdict and the predicted position.
 
         State per axis [p, v, d]: p' = v, v' = gain u + drag v + bias + d, where d is the
         acceleration the model cannot know (gusts), a first-order Gauss-Markov process. The
@@ -387,4 +395,4 @@ class FlightObserver:
         self.kf_P = np.where(keep[..., None, None], self.kf_P, new_P)
         gated &= ~keep
         self.counters.gated += int(gated.sum())
-        return np.where(keep, 0.0, innov), gated
+        return np.where(keep, 0.0, innov), gated, x_pred[..., 0]

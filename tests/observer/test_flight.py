@@ -138,3 +138,24 @@ def test_config_validation_names_the_key():
         FlightConfig(poles=(-1.0, -1.0))
     with pytest.raises(ValueError, match="poles"):
         FlightConfig(poles=(1.0, -1.0))
+
+
+def test_a_position_spike_is_gated_and_kept_out_of_the_weights():
+    s = prepare(load_scenario("figure8"), [0], CASES[1], duration_s=60.0)
+    clean, spiked = FlightObserver(), FlightObserver()
+    dt = np.diff(s.t[0], prepend=s.t[0, 0] - 0.02)
+    k_spike = int(np.searchsorted(s.t[0], 40.0))
+    worst = 0.0
+    for k in range(s.t.shape[1]):
+        y = s.pos[0, k].copy()
+        a = clean.step(dt[k], y, s.quat[0, k], s.thrust[0, k])
+        if k == k_spike:
+            y[1] += 513.0  # the public PX4 log's spike
+        b = spiked.step(dt[k], y, s.quat[0, k], s.thrust[0, k])
+        if k == k_spike:
+            assert b.rejected[0, 1]
+        worst = max(worst, float(np.abs(a.vel_ned - b.vel_ned).max()))
+    # Losing one sample (the spiked one is replaced by the prediction) moves the estimate a little;
+    # believing a 513 m jump would move it by metres per second.
+    assert worst < 0.05
+    assert np.linalg.norm(clean.W - spiked.W) < 1e-3 * np.linalg.norm(clean.W)

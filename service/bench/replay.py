@@ -1,0 +1,98 @@
+"""Replay speed: the fast path (scan + decode used ids + Estimator + .rrd) against a plain
+pymavlink ``recv_match()`` loop reading the same plant tlog, side by side in one run."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+DEFAULT_MESSAGES = 200_000
+RATES_HZ = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE": 50.0}  # positions and attitude at 50 Hz
+_MSGS_PER_S = 327.0  # the plant's streams with RATES_HZ (see sitl_plant.emitter.DEFAULT_RATES_HZ)
+
+
+def cache_dir() -> Path:
+    """Where the benchmark tlog is written once ($PI_OBSERVER_CACHE, else ~/.cache/pi-observer)."""
+    root = os.environ.get("PI_OBSERVER_CACHE") or Path.home() / ".cache" / "pi-observer"
+    return Path(root) / "bench"
+
+
+def make_tlog(messages: int, seed: int = 1) -> Path:
+    """The plant's figure-8 tlog with about ``messages`` frames (written once, then reused)."""
+    from sitl_plant.cli import PlantOptions, PlantRunner
+
+    d = cache_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / f"figure8_{messages}_s{seed}.tlog"
+    if not path.exists():
+        tmp = path.with_suffix(".part")
+        duration = messages / _MSGS_PER_S
+        PlantRunner(PlantOptions(scenario="figure8", out="udpout:127.0.0.1:9", speed=0.0, duration_s=duration,
+                                 seed=seed, tlog=tmp, rates_hz=dict(RATES_HZ))).run()
+        tmp.replace(path)
+    return path
+
+
+def time_recv_match(path: Path) -> tuple[float, int]:
+    """Seconds for mavutil.mavlink_connection(path) + recv_match() until None; messages read."""
+    from pymavlink import mavutil
+
+    t0 = time.perf_counter()
+    conn = mavutil.mavlink_connection(str(path))
+    n = 0
+    while conn.recv_match() is not None:
+        n += 1
+    return time.perf_counter() - t0, n
+
+
+def time_read_only(path: Path) -> tuple[float, int]:
+    """Seconds for the fast reader alone (scan + decode + MavlinkDecoder, no observer); samples."""
+    from ..replay.tlog_reader import TlogSource
+
+    t0 = time.perf_counter()
+    n = sum(1 for _ in TlogSource(path))
+    return time.perf_counter() - t0, n
+
+
+def run_replay_bench(messages: int = DEFAULT_MESSAGES) -> dict:
+    """Print and return both times, the ratio, and the replay's breakdown."""
+    from ..replay.run import ReplayOptions, replay_file
+
+    path = make_tlog(messages)
+    t_pm, n = time_recv_match(path)
+    t_read, n_samples = time_read_only(path)
+    with tempfile.TemporaryDirectory() as tmp:
+        rrd = str(Path(tmp) / "bench.rrd")
+        t0 = time.perf_counter()
+        rep = replay_file(path, ReplayOptions(rrd=rrd))
+        t_replay = time.perf_counter() - t0
+        rrd_bytes = Path(rrd).stat().st_size if Path(rrd).exists() else 0
+    if rep.error:
+        raise RuntimeError(f"replay failed: {rep.error}")
+    est = rep.timings_s.get("estimator", 0.0)
+    out = {
+        "tlog": str(path), "messages": n, "position_samples": rep.samples_used,
+        "recv_match_s": t_pm, "replay_s": t_replay, "ratio": t_pm / t_replay,
+        "read_only_s": t_read, "read_only_ratio": t_pm / t_read, "samples": n_samples,
+        "estimator_s": est, "estimator_us_per_position": 1e6 * est / max(rep.samples_used, 1),
+        "outputs_s": rep.timings_s.get("outputs", 0.0), "rrd_bytes": rrd_bytes,
+    }
+    print(f"tlog {path} ({n} messages, {rep.samples_used} positions used)")
+    print(f"pymavlink recv_match() loop, read only:     {t_pm:7.2f} s")
+    print(f"pi-observer replay end to end (+ .rrd):     {t_replay:7.2f} s   ratio {out['ratio']:.2f}x")
+    print(f"  of which Estimator.push:                  {est:7.2f} s   ({out['estimator_us_per_position']:.0f} us per position)")
+    print(f"  of which .rrd (send_columns) + scoring:   {out['outputs_s']:7.2f} s")
+    print(f"fast reader alone (scan, decode, samples):  {t_read:7.2f} s   ratio {out['read_only_ratio']:.2f}x")
+    return out
+
+
+def cmd_replay_bench(args) -> int:
+    """``python -m service.bench replay [--messages N] [--json]``."""
+    import json
+
+    out = run_replay_bench(args.messages)
+    if args.json:
+        print(json.dumps(out))
+    return 0

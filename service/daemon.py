@@ -1,0 +1,392 @@
+"""The live service: source -> bounded queue -> Estimator -> sinks, in one asyncio loop.
+
+Counts everything (samples, estimates, skips by reason, resets, queue drops, sink errors), notices
+a silent link (no position for ``link_timeout_s``: logged, the service keeps waiting and says when
+data returns), stops on SIGTERM/SIGINT or after a duration (draining the queue and closing the
+sinks), and speaks systemd's notify protocol (READY=1, WATCHDOG=1, STATUS=) when $NOTIFY_SOCKET
+is set.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import signal
+import socket
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .estimator import Estimator
+from .samples import GroundTruth, PositionSample
+from .sources.base import LinkEvent, Received, Source, parse_connect
+
+log = logging.getLogger("pi_observer.daemon")
+YIELD_EVERY = 16  # items handled between forced yields, so I/O is read while the queue is busy
+
+
+class SdNotify:
+    """systemd's notify datagrams to $NOTIFY_SOCKET (a no-op without it)."""
+
+    def __init__(self, env: dict[str, str] | None = None):
+        env = os.environ if env is None else env
+        self.path = env.get("NOTIFY_SOCKET") or None
+        self.watchdog_s: float | None = None
+        usec, pid = env.get("WATCHDOG_USEC"), env.get("WATCHDOG_PID")
+        if usec and usec.isdigit() and int(usec) > 0 and (not pid or pid == str(os.getpid())):
+            self.watchdog_s = int(usec) * 1e-6
+        self.errors = 0
+        self._sock: socket.socket | None = None
+
+    def send(self, text: str) -> bool:
+        """Send one notification (e.g. ``READY=1``); False without a socket or on error (counted)."""
+        if not self.path:
+            return False
+        addr = "\0" + self.path[1:] if self.path.startswith("@") else self.path
+        try:
+            if self._sock is None:
+                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+                self._sock.setblocking(False)
+            self._sock.sendto(text.encode(), addr)
+            return True
+        except OSError:
+            self.errors += 1
+            return False
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+
+class Latency:
+    """Arrival -> sinks done, in ns: the last ``size`` values for percentiles, the max of all."""
+
+    def __init__(self, size: int = 1 << 16):
+        self.buf = np.zeros(size, dtype=np.int64)
+        self.n = 0
+        self.max_ns = 0
+
+    def add(self, ns: int) -> None:
+        self.buf[self.n % len(self.buf)] = ns
+        self.n += 1
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def figures_ms(self) -> dict[str, float | None]:
+        """p50, p99 (of the last ``size``) and max, in ms."""
+        if self.n == 0:
+            return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+        v = self.buf[: min(self.n, len(self.buf))]
+        p50, p99 = np.percentile(v, [50, 99])
+        return {"p50_ms": float(p50) * 1e-6, "p99_ms": float(p99) * 1e-6, "max_ms": self.max_ns * 1e-6}
+
+
+@dataclass
+class Summary:
+    """What a run did; logged at exit."""
+
+    wall_s: float = 0.0
+    samples: dict[str, int] = field(default_factory=dict)
+    estimates: int = 0
+    estimator: dict[str, int] = field(default_factory=dict)  # skipped / reset / restart by reason
+    source: dict[str, int] = field(default_factory=dict)
+    ignored: dict[str, int] = field(default_factory=dict)
+    queue_drops: int = 0
+    queue_max: int = 0
+    queue_size: int = 0
+    sink_errors: dict[str, int] = field(default_factory=dict)
+    link_losses: int = 0
+    longest_outage_s: float = 0.0
+    latency: dict[str, float | None] = field(default_factory=dict)
+    latency_estimate: dict[str, float | None] = field(default_factory=dict)
+
+    def lines(self) -> list[str]:
+        """Human-readable summary lines."""
+        fmt = lambda d: ", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"  # noqa: E731
+        lat = self.latency
+        lat_s = "n/a" if lat.get("p50_ms") is None else \
+            f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, max {lat['max_ms']:.3f} ms"
+        return [
+            f"ran {self.wall_s:.1f} s: {self.estimates} estimates from {sum(self.samples.values())} samples ({fmt(self.samples)})",
+            f"estimator: {fmt(self.estimator)}",
+            f"link: {fmt(self.source)}; losses {self.link_losses}, longest outage {self.longest_outage_s:.1f} s",
+            f"ignored: {fmt(self.ignored)}",
+            f"queue: max depth {self.queue_max} of {self.queue_size}, drops {self.queue_drops}",
+            f"sink errors: {fmt(self.sink_errors)}",
+            f"latency arrival -> sinks: {lat_s}",
+        ]
+
+
+def _name(sink: Any) -> str:
+    return type(sink).__name__
+
+
+class Daemon:
+    """One source, one Estimator, many sinks. ``await run()``; ``stop()`` from anywhere in the loop."""
+
+    def __init__(self, source: Source, estimator: Estimator, sinks: list, *, link_timeout_s: float = 2.0,
+                 status_s: float = 10.0, notify: SdNotify | None = None, connect: str = ""):
+        self.source, self.estimator, self.sinks = source, estimator, list(sinks)
+        self.link_timeout_s, self.status_s = link_timeout_s, status_s
+        self.notify = notify or SdNotify({})
+        self.connect = connect or source.describe()
+        self.samples: Counter[str] = Counter()
+        self.sink_errors: Counter[str] = Counter()
+        self.latency, self.latency_estimate = Latency(), Latency()
+        self.estimates = 0
+        self.link_losses = 0
+        self.longest_outage_s = 0.0
+        self.lost_since: float | None = None  # monotonic time of the last position before a loss
+        self.last_position: float | None = None
+        self._stop = asyncio.Event()
+        self._t0 = time.monotonic()
+        self.running = False
+
+    def stop(self) -> None:
+        """Ask the run to finish (signal-safe within the loop)."""
+        self._stop.set()
+
+    # -- the loop ----------------------------------------------------------------------------
+    async def run(self, duration_s: float | None = None, install_signals: bool = True) -> Summary:
+        """Serve until stopped or ``duration_s`` elapsed; always closes source and sinks."""
+        loop = asyncio.get_running_loop()
+        signals = []
+        if install_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                try:
+                    loop.add_signal_handler(sig, self._on_signal, sig)
+                    signals.append(sig)
+                except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
+                    pass
+        self._t0 = time.monotonic()
+        try:
+            await self.source.open()
+        except BaseException:
+            for sig in signals:
+                loop.remove_signal_handler(sig)
+            self._close_sinks()
+            raise
+        self.running = True
+        log.info("serving", extra={"fields": {"source": self.source.describe(), "sinks": [_name(s) for s in self.sinks],
+                                               "queue_size": self.source.queue.maxsize}})
+        self.notify.send(f"READY=1\nSTATUS=waiting for telemetry on {self.connect}")
+        consumer = asyncio.create_task(self._consume(), name="estimation-loop")
+        watch = asyncio.create_task(self._watch(consumer), name="watchdog")
+        stopper = asyncio.create_task(self._stop.wait())
+        try:
+            await asyncio.wait([consumer, stopper], timeout=duration_s, return_when=asyncio.FIRST_COMPLETED)
+            if consumer.done() and consumer.exception() is not None:
+                log.error("estimation loop failed", exc_info=consumer.exception())
+        finally:
+            self.notify.send("STOPPING=1")
+            for t in (consumer, watch, stopper):
+                t.cancel()
+            await asyncio.gather(consumer, watch, stopper, return_exceptions=True)
+            await self.source.close()
+            self._drain()
+            self._close_sinks()
+            for sig in signals:
+                loop.remove_signal_handler(sig)
+            self.running = False
+            self.notify.close()
+        summary = self.summary()
+        log.info("summary", extra={"fields": summary.__dict__})
+        return summary
+
+    def _on_signal(self, sig: int) -> None:
+        log.info("stopping", extra={"fields": {"signal": signal.Signals(sig).name}})
+        self.stop()
+
+    async def _consume(self) -> None:
+        n = 0
+        async for rx in self.source:
+            self.handle(rx)
+            n += 1
+            if n % YIELD_EVERY == 0:
+                await asyncio.sleep(0)
+
+    def _drain(self) -> None:
+        """Handle what is still queued at shutdown (bounded by the queue size)."""
+        q = self.source.queue
+        while not q.empty():
+            self.handle(q.get_nowait())
+
+    def handle(self, rx: Received) -> None:
+        """One item: events to logs and sinks, samples through the estimator, estimates to sinks."""
+        item = rx.item
+        if isinstance(item, LinkEvent):
+            self._link_event(item)
+            return
+        self.samples[type(item).__name__] += 1
+        if isinstance(item, PositionSample):
+            self._position_arrived()
+        elif isinstance(item, GroundTruth):
+            for sink in self.sinks:
+                self._call(sink, "truth", item)
+        try:
+            est = self.estimator.push(item)
+        except Exception as exc:  # the estimator is pure and tested; never let one sample stop the service
+            self.estimator.counts[f"error: {type(exc).__name__}"] += 1
+            if self.estimator.counts[f"error: {type(exc).__name__}"] == 1:
+                log.exception("estimator error (logged once, counted)")
+            return
+        if est is None:
+            return
+        self.estimates += 1
+        self.latency_estimate.add(time.perf_counter_ns() - rx.arrival_ns)
+        wall = time.time()
+        for sink in self.sinks:
+            self._call(sink, "estimate", est, wall)
+        self.latency.add(time.perf_counter_ns() - rx.arrival_ns)
+
+    def _call(self, sink: Any, method: str, *args) -> None:
+        try:
+            getattr(sink, method)(*args)
+        except Exception as exc:  # a sink never stops estimation
+            key = f"{_name(sink)}.{method}: {type(exc).__name__}"
+            self.sink_errors[key] += 1
+            if self.sink_errors[key] == 1:
+                log.warning("sink error (logged once, counted)", extra={"fields": {"sink": key, "error": str(exc)}})
+
+    def _event(self, text: str, level: str = "info", t_s: float | None = None, **fields) -> None:
+        log.log(logging.getLevelName(level.upper()), text, extra={"fields": fields})
+        for sink in self.sinks:
+            self._call(sink, "event", text, level, t_s)
+
+    def _link_event(self, ev: LinkEvent) -> None:
+        self._event(f"{ev.kind}: {ev.text}", ev.level, ev.t_s, kind=ev.kind)
+
+    def _position_arrived(self) -> None:
+        now = time.monotonic()
+        if self.lost_since is not None:
+            outage = now - self.lost_since
+            self.longest_outage_s = max(self.longest_outage_s, outage)
+            self.lost_since = None
+            self._event(f"link back after {outage:.1f} s without positions", "info", outage_s=round(outage, 3))
+            self.notify.send("STATUS=estimating")
+        elif self.last_position is None:
+            self._event("telemetry flowing", "info", source=self.source.describe())
+            self.notify.send("STATUS=estimating")
+        self.last_position = now
+
+    async def _watch(self, consumer: asyncio.Task) -> None:
+        """Link-loss detection, status lines and the systemd watchdog, every 0.2 s."""
+        last_status = last_dog = time.monotonic()
+        waiting_warned = 0.0
+        while True:
+            await asyncio.sleep(0.2)
+            now = time.monotonic()
+            if self.last_position is not None and self.lost_since is None and now - self.last_position > self.link_timeout_s:
+                self.lost_since = self.last_position
+                self.link_losses += 1
+                self._event(f"link lost: no position for {now - self.last_position:.1f} s; waiting", "warning",
+                            source=self.source.describe())
+                self.notify.send(f"STATUS=link lost, waiting for telemetry on {self.connect}")
+            if self.last_position is None and now - self._t0 > self.link_timeout_s and now - waiting_warned > 30.0:
+                waiting_warned = now
+                log.warning("no telemetry yet", extra={"fields": {"source": self.source.describe(),
+                                                                  "waited_s": round(now - self._t0, 1)}})
+            if self.notify.watchdog_s and now - last_dog >= self.notify.watchdog_s / 2 and not consumer.done():
+                last_dog = now
+                self.notify.send("WATCHDOG=1")
+            if now - last_status >= self.status_s:
+                last_status = now
+                status = self.status()
+                log.info("status", extra={"fields": status})
+                self.notify.send(f"STATUS={'link lost' if self.lost_since else 'estimating'}: "
+                                 f"{self.estimates} estimates, {self.source.queue_drops} queue drops")
+
+    def status(self) -> dict:
+        """A few live counters."""
+        return {"estimates": self.estimates, "samples": sum(self.samples.values()), "queue": self.source.queue.qsize(),
+                "queue_drops": self.source.queue_drops, "sink_errors": sum(self.sink_errors.values()),
+                "link": "lost" if self.lost_since is not None else ("up" if self.last_position else "waiting"),
+                **{k: round(v, 3) if v is not None else None for k, v in self.latency.figures_ms().items()}}
+
+    def _close_sinks(self) -> None:
+        for sink in self.sinks:
+            self._call(sink, "close")
+
+    def summary(self) -> Summary:
+        """The counters now."""
+        return Summary(
+            wall_s=time.monotonic() - self._t0, samples=dict(self.samples), estimates=self.estimates,
+            estimator={k: v for k, v in self.estimator.counts.items() if k != "estimates"},
+            source=dict(self.source.counts), ignored=self.source.ignored(), queue_drops=self.source.queue_drops,
+            queue_max=self.source.queue_max, queue_size=self.source.queue.maxsize, sink_errors=dict(self.sink_errors),
+            link_losses=self.link_losses, longest_outage_s=self.longest_outage_s,
+            latency=self.latency.figures_ms(), latency_estimate=self.latency_estimate.figures_ms(),
+        )
+
+
+# -- wiring from configuration -------------------------------------------------------------------
+def build_source(cfg) -> Source:
+    """The configured source (``cfg``: a ServiceConfig)."""
+    s, ep = cfg.source, parse_connect(cfg.source.connect)
+    target = s.target_system or None
+    if s.kind == "mavsdk":
+        from .sources.mavsdk_source import MavsdkSource
+
+        return MavsdkSource(ep, rates_hz=s.rates, position_time=s.mavsdk_position_time, thrust=s.mavsdk_thrust,
+                            truth=s.mavsdk_truth, target_system=target, rate_report_s=s.rate_report_s,
+                            queue_size=cfg.loop.queue_size)
+    from .sources.pymavlink_source import PymavlinkSource
+
+    return PymavlinkSource(ep, target_system=target, position_source=s.position_source, rates_hz=s.rates,
+                           local_port=s.local_port, bind_host=s.bind_host or None, own_system_id=s.system_id,
+                           own_component_id=s.component_id, rate_report_s=s.rate_report_s,
+                           queue_size=cfg.loop.queue_size)
+
+
+class SinkSetupError(ValueError):
+    """A configured sink could not be opened (a bad path or URL), naming its key."""
+
+
+def _mavlink_out(url: str, system_id: int):
+    from .sinks.mavlink_out import MavlinkOutSink
+
+    ep = parse_connect(url)
+    if ep.kind != "udpout":
+        raise ValueError(f"expected udpout:HOST:PORT, got {url!r}")
+    return MavlinkOutSink(f"udpout:{ep.host}:{ep.port}", source_system=system_id)
+
+
+def build_sinks(cfg) -> list:
+    """The configured sinks; a file or URL that cannot be opened raises SinkSetupError naming the key.
+    A Rerun viewer that is not there is not an error: the RerunSink logs it and keeps accepting."""
+    sk = cfg.sinks
+    wanted = []
+    if sk.rerun != "off" or sk.rerun_save:
+        def rerun():
+            from .sinks.rerun_sink import RerunSink
+
+            return RerunSink(sk.rerun, save_path=sk.rerun_save or None, paper=cfg.estimator.paper)
+        wanted.append(("sinks.rerun", rerun))
+    if sk.csv:
+        def csv():
+            from .sinks.csv_sink import CsvSink
+
+            return CsvSink(sk.csv)
+        wanted.append(("sinks.csv", csv))
+    if sk.jsonl:
+        def jsonl():
+            from .sinks.jsonl_sink import JsonlSink
+
+            return JsonlSink(sk.jsonl)
+        wanted.append(("sinks.jsonl", jsonl))
+    if sk.mavlink_out:
+        wanted.append(("sinks.mavlink_out", lambda: _mavlink_out(sk.mavlink_out, cfg.source.system_id)))
+    sinks: list = []
+    for key, make in wanted:
+        try:
+            sinks.append(make())
+        except (OSError, ValueError) as exc:
+            for s in sinks:
+                s.close()
+            raise SinkSetupError(f"{key}: {exc}") from None
+    return sinks

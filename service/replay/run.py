@@ -1,0 +1,468 @@
+"""Replay one log through the Estimator into a FileReport; many logs on a process pool or Dask.
+
+``replay_file`` never raises for a bad log: the reason goes into ``FileReport.error`` and every
+figure computable from what was read before the damage is still filled in.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..estimator import Estimate, EstimateColumns, Estimator
+from ..samples import GroundTruth, PositionSample
+from . import LogError, ReadStats
+
+LOG_SUFFIXES = (".tlog", ".ulg")
+KF_CV_Q = 1.0  # m^2/s^3: the constant-velocity baseline's process noise (r = flight.position_noise_m)
+SIMSTATE_TRUTH_GAP_S = 0.6  # SIMSTATE comes at ~4 Hz: interpolate across up to this
+_CHUNK = 4096
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How to replay (picklable: it travels to pool and Dask workers)."""
+
+    config: str | None = None  # observer TOML (None: config/observer.toml)
+    sysid: int | None = None
+    speed: float | None = None  # None: as fast as possible; 1.0: real time (autopilot clock)
+    rrd: str | None = None
+    csv: str | None = None
+    truth: str | None = None  # truth sidecar; None: NAME.csv/NAME.parquet beside NAME.tlog
+    progress: bool = False
+
+
+@dataclass
+class FileReport:
+    """Everything the report shows for one file (JSON figures are None where they do not apply)."""
+
+    path: str
+    format: str | None = None
+    duration_s: float | None = None
+    samples_used: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+    noted: dict[str, int] = field(default_factory=dict)
+    frames: int = 0
+    not_decoded: int = 0
+    gaps: int = 0
+    longest_gap_s: float | None = None
+    resets: dict[str, int] = field(default_factory=dict)
+    gated: int = 0
+    truth_source: str | None = None
+    rmse_vs_log_mps: float | None = None
+    rmse_vs_truth_mps: float | None = None
+    kf_cv_rmse_vs_log_mps: float | None = None
+    kf_cv_rmse_vs_truth_mps: float | None = None
+    converge_s: float | None = None
+    outputs: list[str] = field(default_factory=list)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+
+    @property
+    def samples_skipped(self) -> int:
+        """Total of ``skipped``."""
+        return int(sum(self.skipped.values()))
+
+
+def detect_format(path: Path) -> str:
+    """'ulog' (by magic, or a .ulg name) or 'tlog'."""
+    from .ulog_reader import ULOG_MAGIC
+
+    with open(path, "rb") as f:
+        head = f.read(len(ULOG_MAGIC))
+    return "ulog" if head == ULOG_MAGIC or path.suffix.lower() == ".ulg" else "tlog"
+
+
+def concat_columns(chunks: list[EstimateColumns]) -> EstimateColumns:
+    """Join column chunks (built every few thousand estimates to bound memory)."""
+    if len(chunks) == 1:
+        return chunks[0]
+    if not chunks:
+        return EstimateColumns.from_estimates([])
+    cat = lambda name: (None if getattr(chunks[0], name) is None  # noqa: E731
+                        else np.concatenate([getattr(c, name) for c in chunks]))
+    names = ("t_s", "vel_ned", "pos_ned", "meas_pos_ned", "weights", "residual", "ref_vel_ned", "paper_vel_ned",
+             "paper_weights", "restarted")
+    return EstimateColumns(**{n: cat(n) for n in names})
+
+
+class Pacer:
+    """Sleeps so samples come out at ``speed`` x the autopilot clock (python-can MessageSync style:
+    a step back in time or a gap over ``skip_s`` restarts the pacing instead of waiting)."""
+
+    def __init__(self, speed: float, skip_s: float = 60.0):
+        self.speed, self.skip_s = speed, skip_s
+        self.t0: float | None = None
+        self.last = 0.0
+        self.wall0 = 0.0
+
+    def wait(self, t_s: float) -> None:
+        """Block until the wall time of autopilot time ``t_s``."""
+        now = time.monotonic()
+        if self.t0 is None or t_s < self.last - 1.0 or t_s - self.last > self.skip_s:
+            self.t0, self.wall0 = t_s, now
+        self.last = max(self.last, t_s) if t_s >= self.last - 1.0 else t_s
+        delay = self.wall0 + (t_s - self.t0) / self.speed - now
+        if delay > 0:
+            time.sleep(delay)
+
+
+class Progress:
+    """A one-line progress bar on stderr when it is a terminal; silent otherwise."""
+
+    def __init__(self, label: str, enabled: bool):
+        self.label, self.enabled = label, enabled and sys.stderr.isatty()
+        self.last = 0.0
+
+    def update(self, fraction: float, extra: str = "", force: bool = False) -> None:
+        """Redraw at most 5 times a second."""
+        now = time.monotonic()
+        if not self.enabled or (not force and now - self.last < 0.2):
+            return
+        self.last = now
+        n = int(30 * min(max(fraction, 0.0), 1.0))
+        print(f"\r{self.label} [{'#' * n}{'.' * (30 - n)}] {100 * fraction:5.1f}% {extra}", end="", file=sys.stderr)
+
+    def done(self) -> None:
+        if self.enabled:
+            print(file=sys.stderr)
+
+
+def epochs(t: np.ndarray, back_s: float) -> np.ndarray:
+    """Clock epoch per sample: +1 at every step back by more than ``back_s`` (a reboot)."""
+    if len(t) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.concatenate([[0], np.cumsum(np.diff(t) < -back_s)]).astype(np.int64)
+
+
+def truth_matrix(t: np.ndarray, truth_t: np.ndarray, truth_vel: np.ndarray, back_s: float, max_gap_s: float):
+    """Truth velocity at estimate times (K, 3), never interpolating across a clock step back."""
+    from ..scoring import truth_at
+
+    out = np.full((len(t), 3), np.nan)
+    if len(truth_t) < 2:
+        return out
+    e_est, e_tru = epochs(t, back_s), epochs(truth_t, back_s)
+    for e in np.unique(e_est):
+        sel, tsel = e_est == e, e_tru == e
+        if tsel.sum() >= 2:
+            out[sel] = truth_at(t[sel], truth_t[tsel], truth_vel[tsel], max_gap_s=max_gap_s)
+    return out
+
+
+class _Run:
+    """State of one file's replay: estimator, baseline, truth and estimate columns."""
+
+    def __init__(self, flight, options: ReplayOptions):
+        from ..observer.baselines import ConstantVelocityKF
+
+        self.est = Estimator(flight)
+        self.flight = flight
+        self.kf_factory = lambda: ConstantVelocityKF(KF_CV_Q, flight.position_noise_m)  # noqa: E731
+        self.kf = None
+        self.kf_last_t = 0.0
+        self.kf_vel: list[np.ndarray] = []
+        self.pending: list[Estimate] = []
+        self.chunks: list[EstimateColumns] = []
+        self.truth_t: list[float] = []
+        self.truth_v: list[np.ndarray] = []
+        self.positions = 0
+        self.t_est = 0.0
+        self.pacer = Pacer(options.speed) if options.speed else None
+
+    def feed(self, samples: Iterable, progress: Callable[[], None]) -> None:
+        """Push every sample; run the baseline on the positions the observer used."""
+        push, pacer, clock = self.est.push, self.pacer, time.perf_counter
+        n = 0
+        for s in samples:
+            if pacer is not None:
+                pacer.wait(s.t_s)
+            if type(s) is GroundTruth:
+                self.truth_t.append(s.t_s)
+                self.truth_v.append(s.vel_ned)
+            elif type(s) is PositionSample:
+                self.positions += 1
+            c0 = clock()
+            e = push(s)
+            self.t_est += clock() - c0
+            if e is not None:
+                self._baseline(e)
+                self.pending.append(e)
+                if len(self.pending) >= _CHUNK:
+                    self.flush()
+            n += 1
+            if n & 1023 == 0:
+                progress()
+
+    def _baseline(self, e: Estimate) -> None:
+        if e.restarted or self.kf is None:
+            self.kf = self.kf_factory()
+            v = self.kf.step(1.0, e.meas_pos_ned).vel_ned[0]
+        else:
+            v = self.kf.step(e.t_s - self.kf_last_t, e.meas_pos_ned).vel_ned[0]
+        self.kf_last_t = e.t_s
+        self.kf_vel.append(v)
+
+    def flush(self) -> None:
+        if self.pending:
+            self.chunks.append(EstimateColumns.from_estimates(self.pending))
+            self.pending = []
+
+
+def _outputs_for(path: str | None, stem: str | None) -> str | None:
+    """``out.csv`` -> ``out-STEM.csv`` when several files are replayed (``stem`` given)."""
+    if path is None or stem is None:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}-{stem}{p.suffix}"))
+
+
+def replay_file(path: str | Path, options: ReplayOptions = ReplayOptions(), suffix: str | None = None) -> FileReport:
+    """Replay one log and score it; ``suffix`` names per-file outputs when there are several."""
+    t_start = time.perf_counter()
+    path = Path(path)
+    rep = FileReport(path=str(path))
+    try:
+        _replay(path, options, suffix, rep)
+    except LogError as exc:
+        rep.error = str(exc)
+    except OSError as exc:
+        rep.error = f"cannot read: {exc.strerror or exc}"
+    rep.timings_s["total"] = time.perf_counter() - t_start
+    return rep
+
+
+def _source(path: Path, options: ReplayOptions, rep: FileReport):
+    if not path.is_file():
+        raise LogError("no such file" if not path.exists() else "not a file")
+    if path.stat().st_size == 0:
+        rep.format = "tlog" if path.suffix.lower() != ".ulg" else "ulog"
+        raise LogError("empty file (0 bytes)")
+    rep.format = detect_format(path)
+    if rep.format == "ulog":
+        from .ulog_reader import UlogSource
+
+        return UlogSource(path)
+    from .tlog_reader import TlogSource
+
+    return TlogSource(path, target_system=options.sysid)
+
+
+def _replay(path: Path, options: ReplayOptions, suffix: str | None, rep: FileReport) -> None:
+    from ..config import ConfigError, load_flight_config
+
+    try:
+        flight = load_flight_config(options.config)
+    except ConfigError as exc:
+        raise LogError(str(exc)) from None
+    src = _source(path, options, rep)
+    run = _Run(flight, options)
+    bar = Progress(path.name, options.progress)
+    clock = time.perf_counter()
+    error: str | None = None
+    try:
+        run.feed(iter(src), lambda: bar.update(getattr(src, "fraction", 0.0), f"{run.est.counts['estimates']} estimates"))
+    except LogError as exc:
+        error = str(exc)
+    bar.update(1.0, f"{run.est.counts['estimates']} estimates", force=True)
+    bar.done()
+    run.flush()
+    extra = src.finish()
+    rep.timings_s["read_and_estimate"] = time.perf_counter() - clock
+    rep.timings_s["estimator"] = run.t_est
+    _fill(rep, src.stats, run, flight)
+    truth, gap = _truth(path, options, run, extra, src.stats, rep)
+    cols = concat_columns(run.chunks)
+    _score(rep, cols, np.array(run.kf_vel).reshape(-1, 3), truth, gap, run.est.reboot_back_s)
+    if error is None:
+        error = _verdict(src, run, rep)
+    elif src.stats.damage:
+        error = f"{error}; {src.stats.damage[0]}"
+    rep.error = error
+    c0 = time.perf_counter()
+    _write_outputs(rep, cols, truth, options, suffix)
+    rep.timings_s["outputs"] = time.perf_counter() - c0
+
+
+def _fill(rep: FileReport, stats: ReadStats, run: _Run, flight) -> None:
+    counts = run.est.counts
+    rep.frames, rep.not_decoded = stats.frames, int(sum(stats.not_decoded.values()))
+    rep.samples_used = int(counts["estimates"])
+    rep.skipped = dict(stats.skipped) | {k: v for k, v in counts.items() if k.startswith("skipped")}
+    rep.noted = dict(stats.noted) | {k: v for k, v in counts.items() if k == "attitude stale"}
+    rep.resets = {k: v for k, v in counts.items() if k.startswith("reset")}
+    rep.gaps = int(counts["restart: gap"])
+    rep.gated = int(run.est.observer.counters.gated)
+
+
+def _truth(path: Path, options: ReplayOptions, run: _Run, extra: dict, stats: ReadStats, rep: FileReport):
+    """(truth_t, truth_vel) by preference: a sidecar, truth samples in the log, SIMSTATE; and the
+    largest interpolation gap for it."""
+    from .plant_log import find_sidecar, load_truth
+
+    sidecar = Path(options.truth) if options.truth else (find_sidecar(path) if rep.format == "tlog" else None)
+    if sidecar is not None:
+        try:
+            t, v = load_truth(sidecar)
+            rep.truth_source = f"sidecar {sidecar.name}"
+            return (t, v), 0.25
+        except LogError as exc:
+            if options.truth:  # asked for: an error; auto-detected: a note
+                raise
+            rep.noted[str(exc)] = 1
+    if run.truth_t:
+        rep.truth_source = stats.truth_source or "HIL_STATE_QUATERNION"
+        return (np.array(run.truth_t), np.array(run.truth_v).reshape(-1, 3)), 0.25
+    if extra.get("truth") is not None:
+        rep.truth_source = stats.truth_source
+        return extra["truth"], SIMSTATE_TRUTH_GAP_S
+    return None, 0.25
+
+
+def _score(rep: FileReport, cols: EstimateColumns, kf_vel: np.ndarray, truth, gap: float, back_s: float) -> None:
+    from ..scoring import converge_time, rmse
+
+    if len(cols.t_s) == 0:
+        return
+    rep.duration_s = float(np.ptp(cols.t_s)) if not (np.diff(cols.t_s) < 0).any() else float(
+        sum(np.ptp(cols.t_s[epochs(cols.t_s, back_s) == e]) for e in np.unique(epochs(cols.t_s, back_s))))
+    rep.longest_gap_s = float(np.diff(cols.t_s).max()) if len(cols.t_s) > 1 else None
+    rep.rmse_vs_log_mps = rmse(cols.vel_ned, cols.ref_vel_ned)
+    rep.kf_cv_rmse_vs_log_mps = rmse(kf_vel, cols.ref_vel_ned)
+    if truth is not None:
+        tv = truth_matrix(cols.t_s, truth[0], truth[1], back_s, gap)
+        # SIMSTATE has no vertical truth: score the axes it has.
+        axes = np.isfinite(tv).any(axis=0)
+        if axes.any():
+            rep.rmse_vs_truth_mps = rmse(cols.vel_ned[:, axes], tv[:, axes])
+            rep.kf_cv_rmse_vs_truth_mps = rmse(kf_vel[:, axes], tv[:, axes])
+    rep.converge_s = converge_time(cols)
+
+
+def _verdict(src, run: _Run, rep: FileReport) -> str | None:
+    """The one-line reason a file failed (damage, or nothing estimated), or None."""
+    stats: ReadStats = src.stats
+    why: str | None = None
+    if rep.samples_used == 0:
+        dec = getattr(src, "decoder", None)
+        if rep.format == "tlog" and stats.frames == 0:
+            return f"not a tlog: no MAVLink frame found in {Path(rep.path).stat().st_size} bytes"
+        elif dec is not None and dec.target_system is None:
+            why = f"no autopilot heartbeat in {stats.frames} frames (give --sysid)"
+        elif run.positions == 0:
+            who = f" from system {dec.target_system}" if dec is not None else ""
+            why = (f"no position messages{who} (LOCAL_POSITION_NED, ODOMETRY or GLOBAL_POSITION_INT)"
+                   if dec is not None else "no usable position samples")
+            top = Counter(rep.skipped).most_common(1)
+            if dec is None and top:
+                why += f" ({top[0][1]} skipped: {top[0][0]})"
+        else:
+            top = Counter(rep.skipped).most_common(1)
+            why = f"no position used of {run.positions}" + (f" ({top[0][1]} skipped: {top[0][0]})" if top else "")
+    if stats.damage:
+        more = f" (+{len(stats.damage) - 1} more kinds)" if len(stats.damage) > 1 else ""
+        return stats.damage[0] + more + (f"; {why}" if why else "")
+    return why
+
+
+def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: ReplayOptions, suffix: str | None) -> None:
+    if len(cols.t_s) == 0:
+        return
+    tt, tv = (truth if truth is not None else (np.zeros(0), np.zeros((0, 3))))
+    rrd = _outputs_for(options.rrd, suffix)
+    if rrd:
+        from ..sinks.rerun_sink import RerunSink
+
+        sink = RerunSink(f"save:{rrd}", app_id="pi-observer-replay")
+        try:
+            sink.columns(cols, tt, tv)
+        finally:
+            sink.close()
+        rep.outputs.append(rrd)
+    csv_path = _outputs_for(options.csv, suffix)
+    if csv_path:
+        from ..sinks.csv_sink import write_csv
+
+        write_csv(csv_path, cols, tt, tv)
+        rep.outputs.append(csv_path)
+
+
+# --- many files ------------------------------------------------------------------------------
+def expand(inputs: Iterable[str]) -> list[Path]:
+    """Files named, directories (their .tlog/.ulg files, sorted) and globs, in order, no repeats."""
+    import glob
+
+    out: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in LOG_SUFFIXES and q.is_file())
+        elif any(ch in item for ch in "*?[") and not p.exists():
+            found = sorted(Path(g) for g in glob.glob(item, recursive=True))
+        else:
+            found = [p]
+        out.extend(q for q in found if q not in out)
+    return out
+
+
+def suffixes(paths: list[Path]) -> list[str | None]:
+    """Per-file output suffixes (the file stem, made unique), or [None] for a single file."""
+    if len(paths) <= 1:
+        return [None] * len(paths)
+    seen: Counter[str] = Counter()
+    out = []
+    for p in paths:
+        seen[p.stem] += 1
+        out.append(p.stem if seen[p.stem] == 1 else f"{p.stem}-{seen[p.stem]}")
+    return out
+
+
+def replay_many(paths: list[Path], options: ReplayOptions, jobs: int = 1, scheduler: str | None = None,
+                on_done: Callable[[int, int], None] | None = None) -> list[FileReport]:
+    """Replay files in order of ``paths``: inline (jobs 1), a local process pool, or on Dask."""
+    names = suffixes(paths)
+    if scheduler is not None:
+        return _on_dask(paths, names, options, scheduler, on_done)
+    if jobs <= 1 or len(paths) <= 1:
+        out = []
+        for i, (p, s) in enumerate(zip(paths, names)):
+            out.append(replay_file(p, options, s))
+            if on_done:
+                on_done(i + 1, len(paths))
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    quiet = ReplayOptions(**{**options.__dict__, "progress": False})
+    results: list[FileReport | None] = [None] * len(paths)
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(replay_file, p, quiet, s): i for i, (p, s) in enumerate(zip(paths, names))}
+        for n, fut in enumerate(as_completed(futs), 1):
+            results[futs[fut]] = fut.result()
+            if on_done:
+                on_done(n, len(paths))
+    return [r for r in results if r is not None]
+
+
+def _on_dask(paths, names, options: ReplayOptions, scheduler: str, on_done) -> list[FileReport]:
+    """The same job on a Dask distributed cluster (paths and outputs are the workers')."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise SystemExit("pi-observer replay: --scheduler needs dask[distributed] (pip install 'dask[distributed]')")
+    quiet = ReplayOptions(**{**options.__dict__, "progress": False})
+    with Client(scheduler, timeout="10s") as client:
+        futs = [client.submit(replay_file, str(p), quiet, s, pure=False) for p, s in zip(paths, names)]
+        index = {f.key: i for i, f in enumerate(futs)}
+        results: list[FileReport | None] = [None] * len(paths)
+        for n, fut in enumerate(as_completed(futs), 1):
+            results[index[fut.key]] = fut.result()
+            if on_done:
+                on_done(n, len(paths))
+    return [r for r in results if r is not None]

@@ -1,0 +1,100 @@
+"""Compact JSON lines: one object per estimate, truth sample or event, tagged by ``type``.
+
+``{"type":"estimate","t_s":..,"wall_s":..,"vel_ned":[3],"ref_vel_ned":[3]|null,"pos_ned":[3],
+"meas_pos_ned":[3],"weights":[6],"w_norm":..,"residual":[3],"innovation":[3],"restarted":bool}``
+plus ``paper_vel_ned`` / ``paper_w_norm`` (and ``paper_weights`` [108] with ``paper_weights=True``)
+when the paper observer runs; ``{"type":"truth","t_s","vel_ned","pos_ned"}``;
+``{"type":"event","t_s"|null,"wall_s","level","text"}``. Non-finite numbers are written as null.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from ..estimator import Estimate
+from ..samples import GroundTruth
+
+log = logging.getLogger(__name__)
+
+
+def _vec(a) -> list | None:
+    """Array -> list of rounded floats (None for NaN); None stays None."""
+    if a is None:
+        return None
+    return [_f(x) for x in np.asarray(a, dtype=float).reshape(-1)]
+
+
+def _f(x: float) -> float | None:
+    x = float(x)
+    return round(x, 9) if math.isfinite(x) else None
+
+
+class JsonlSink:
+    """Appends one JSON object per line; flushed every ``flush_s`` of wall time and on close."""
+
+    def __init__(self, path: str | Path, paper_weights: bool = False, flush_s: float = 1.0):
+        self.path = Path(path)
+        self.paper_weights = paper_weights
+        self.flush_s = flush_s
+        self.errors: Counter[str] = Counter()
+        self.lines = 0
+        self._last_flush = time.monotonic()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "w", encoding="utf-8")  # a bad path fails at startup
+
+    def estimate(self, est: Estimate, wall_s: float) -> None:
+        """One estimate line."""
+        d = {"type": "estimate", "t_s": _f(est.t_s), "wall_s": _f(wall_s), "vel_ned": _vec(est.vel_ned),
+             "ref_vel_ned": _vec(est.ref_vel_ned), "pos_ned": _vec(est.pos_ned), "meas_pos_ned": _vec(est.meas_pos_ned),
+             "weights": _vec(est.weights), "w_norm": _f(est.w_norm), "residual": _vec(est.residual),
+             "innovation": _vec(est.innovation), "restarted": bool(est.restarted)}
+        if est.paper_vel_ned is not None:
+            d["paper_vel_ned"] = _vec(est.paper_vel_ned)
+        if est.paper_weights is not None:
+            d["paper_w_norm"] = _f(np.linalg.norm(est.paper_weights))
+            if self.paper_weights:
+                d["paper_weights"] = _vec(est.paper_weights)
+        self._write(d)
+
+    def truth(self, gt: GroundTruth) -> None:
+        """One truth line."""
+        self._write({"type": "truth", "t_s": _f(gt.t_s), "vel_ned": _vec(gt.vel_ned), "pos_ned": _vec(gt.pos_ned)})
+
+    def event(self, text: str, level: str = "info", t_s: float | None = None) -> None:
+        """One event line."""
+        self._write({"type": "event", "t_s": None if t_s is None else _f(t_s), "wall_s": _f(time.time()),
+                     "level": level, "text": text})
+
+    def _write(self, d: dict) -> None:
+        if self._f is None:
+            return
+        try:
+            self._f.write(json.dumps(d, separators=(",", ":"), allow_nan=False) + "\n")
+            self.lines += 1
+            if time.monotonic() - self._last_flush >= self.flush_s:
+                self._last_flush = time.monotonic()
+                self._f.flush()
+        except (OSError, ValueError) as exc:
+            self._fail("write", exc)
+
+    def close(self) -> None:
+        """Flush and close; safe twice."""
+        if self._f is None:
+            return
+        try:
+            self._f.close()
+        except OSError as exc:
+            self._fail("close", exc)
+        self._f = None
+
+    def _fail(self, kind: str, exc: BaseException) -> None:
+        self.errors[kind] += 1
+        if self.errors[kind] == 1:
+            log.warning("jsonl %s to %s failed (logged once, counted): %s", kind, self.path, exc)

@@ -1,0 +1,138 @@
+"""Estimates published back over MAVLink 2, so a GCS or MAVProxy can plot them beside the vehicle's.
+
+Sent from ``source_system`` (default 1, the vehicle's, so a GCS groups it with the vehicle) and
+component 191, MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer), at most ``rate_hz`` per second
+(default 10, on the caller's wall clock):
+
+- DEBUG_VECT "PIOBS_V": x, y, z = vn, ve, vd (m/s), time_usec = the estimate's autopilot time;
+- NAMED_VALUE_FLOAT "PIOBS_WN" = ||W|| and "PIOBS_GAIN" = the thrust gain (time_boot_ms = autopilot
+  time); with ``weights=True`` also "PIOBS_DN", "PIOBS_DE", "PIOBS_DD" (drag), "PIOBS_BN", "PIOBS_BE";
+- HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID) so the component is listed;
+- ODOMETRY only with ``odometry=True``: the model position and estimated velocity in LOCAL_NED,
+  attitude and covariances unknown (NaN), estimator_type MAV_ESTIMATOR_TYPE_NAIVE ("no real
+  covariance feedback"): an external estimate, not a sensor. Do not send it to an autopilot that
+  fuses external vision (PX4 EKF2_EV_CTRL): PX4 routes every non-MOCAP ODOMETRY into its vision input.
+
+Out over UDP (``udpout:HOST:PORT``, default 127.0.0.1:14551), non-blocking; socket errors
+(ECONNREFUSED when nobody listens, EAGAIN) are counted in ``errors`` and ignored.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+from collections import Counter
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from ..estimator import Estimate
+from ..samples import GroundTruth
+
+log = logging.getLogger(__name__)
+
+DEFAULT_URL = "udpout:127.0.0.1:14551"
+SOURCE_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+VECT_NAME = b"PIOBS_V"
+WEIGHT_VALUE_NAMES = (b"PIOBS_GAIN", b"PIOBS_DN", b"PIOBS_DE", b"PIOBS_DD", b"PIOBS_BN", b"PIOBS_BE")
+
+
+def parse_udpout(url: str) -> tuple[str, int]:
+    """'udpout:127.0.0.1:14551' -> ('127.0.0.1', 14551); ValueError otherwise."""
+    kind, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if kind != "udpout" or not host or not port.isdigit():
+        raise ValueError(f"mavlink out: expected udpout:HOST:PORT, got {url!r}")
+    return host, int(port)
+
+
+class _Writer:
+    """The file pymavlink writes packed frames to: one datagram each, errors counted."""
+
+    def __init__(self, sock: socket.socket, errors: Counter):
+        self.sock, self.errors, self.sent = sock, errors, 0
+
+    def write(self, buf: bytes) -> None:
+        try:
+            self.sock.send(buf)
+            self.sent += 1
+        except OSError as exc:
+            kind = f"send: {exc.strerror or type(exc).__name__}"
+            self.errors[kind] += 1
+            if self.errors[kind] == 1:
+                log.warning("mavlink out %s (logged once, counted)", kind)
+
+
+class MavlinkOutSink:
+    """Publishes each estimate (rate-limited) as DEBUG_VECT + NAMED_VALUE_FLOAT (+ ODOMETRY)."""
+
+    def __init__(self, url: str = DEFAULT_URL, source_system: int = 1, source_component: int = SOURCE_COMPONENT,
+                 rate_hz: float = 10.0, weights: bool = False, odometry: bool = False, heartbeat: bool = True):
+        self.url = url
+        self.addr = parse_udpout(url)
+        self.min_dt = 1.0 / rate_hz if rate_hz > 0 else 0.0
+        self.weights, self.odometry, self.heartbeat = weights, odometry, heartbeat
+        self.errors: Counter[str] = Counter()
+        self.published = 0
+        self.skipped = 0
+        self._last = -math.inf
+        self._last_hb = -math.inf
+        self._sock = socket.socket(socket.AF_INET6 if ":" in self.addr[0] else socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+        self._sock.connect(self.addr)  # connected: a refused port is reported (and counted)
+        self._writer = _Writer(self._sock, self.errors)
+        self.mav = mavlink2.MAVLink(self._writer, srcSystem=source_system, srcComponent=source_component)
+
+    @property
+    def frames_sent(self) -> int:
+        """Datagrams the OS accepted."""
+        return self._writer.sent
+
+    def estimate(self, est: Estimate, wall_s: float) -> None:
+        """Send this estimate unless one went out less than 1/rate_hz ago (wall clock)."""
+        if self._sock is None:
+            return
+        if self.heartbeat and wall_s - self._last_hb >= 1.0:
+            self._last_hb = wall_s
+            self._send(lambda: self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                       mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                       mavlink2.MAV_STATE_ACTIVE))
+        if wall_s - self._last < self.min_dt:
+            self.skipped += 1
+            return
+        self._last = wall_s
+        t_us, t_ms = max(0, int(round(est.t_s * 1e6))), max(0, int(round(est.t_s * 1e3))) & 0xFFFFFFFF
+        v = [float(x) for x in est.vel_ned]
+        self._send(lambda: self.mav.debug_vect_send(VECT_NAME, t_us, *v))
+        self._send(lambda: self.mav.named_value_float_send(t_ms, b"PIOBS_WN", est.w_norm))
+        names = WEIGHT_VALUE_NAMES if self.weights else WEIGHT_VALUE_NAMES[:1]
+        for name, w in zip(names, est.weights):
+            self._send(lambda name=name, w=w: self.mav.named_value_float_send(t_ms, name, float(w)))
+        if self.odometry:
+            p = [float(x) for x in est.pos_ned]
+            nan = math.nan
+            self._send(lambda: self.mav.odometry_send(
+                t_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_NED, *p, [nan, 0, 0, 0], *v,
+                nan, nan, nan, [nan] + [0.0] * 20, [nan] + [0.0] * 20, estimator_type=mavlink2.MAV_ESTIMATOR_TYPE_NAIVE))
+        self.published += 1
+
+    def _send(self, fn) -> None:
+        """Pack and send one message; a packing error is counted, never raised."""
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - a bad value must not stop estimation
+            self.errors[f"pack: {type(exc).__name__}"] += 1
+            if self.errors[f"pack: {type(exc).__name__}"] == 1:
+                log.warning("mavlink out: could not pack a message (logged once, counted): %s", exc)
+
+    def truth(self, gt: GroundTruth) -> None:
+        """Truth is not published."""
+
+    def event(self, text: str, level: str = "info", t_s: float | None = None) -> None:
+        """Events are not published (a GCS gets the vehicle's own STATUSTEXT)."""
+
+    def close(self) -> None:
+        """Close the socket; safe twice."""
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None

@@ -1,0 +1,330 @@
+"""The same samples through MAVSDK 4 (the native ctypes binding): its telemetry plugin.
+
+What comes from where:
+
+- position and the EKF reference velocity: ``telemetry.position_velocity_ned`` (PX4's
+  LOCAL_POSITION_NED). MAVSDK drops the message's ``time_boot_ms``, so the time is assigned by
+  ``position_time``:
+
+  * ``"matched"`` (default): MAVSDK's MavlinkDirect plugin also delivers the raw
+    LOCAL_POSITION_NED; the telemetry sample is paired with the raw message carrying the very
+    same position (both are the same float32 values, so the match is exact) and takes its
+    ``time_boot_ms``. A sample with no partner within 0.25 s falls back to the receiver clock
+    (below) and is counted.
+  * ``"receiver"``: the receiver's monotonic clock at delivery, mapped onto the autopilot's
+    clock with the offset seen on the attitude stream (which does carry ``time_boot_ms``):
+    offset = the smallest (receipt - autopilot time) over the last 2 s, i.e. the least delayed
+    attitude. Delivery jitter (loop and MAVSDK threads, ~0.1-1 ms) becomes time noise.
+- attitude: ``telemetry.attitude_quaternion`` (its ``timestamp_us`` is the autopilot's).
+- thrust setpoint: the telemetry plugin has none (ACTUATOR_CONTROL_TARGET is not PX4's
+  ATTITUDE_TARGET), so ATTITUDE_TARGET through MavlinkDirect when ``thrust`` is on; otherwise
+  the observer uses its hover-thrust prior.
+- simulator truth: ``telemetry.ground_truth`` has only lat/lon/alt, so HIL_STATE_QUATERNION's
+  velocity through MavlinkDirect when ``truth`` is on.
+
+MAVSDK picks the first autopilot (or waits for ``target_system``); other systems are not seen.
+Rates: ``set_rate_position_velocity_ned``, ``set_rate_attitude_quaternion`` and a
+SET_MESSAGE_INTERVAL COMMAND_LONG for ATTITUDE_TARGET.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections import OrderedDict, deque
+
+import numpy as np
+
+from ..samples import AttitudeSample, GroundTruth, PositionSample, ThrustSample
+from .base import Endpoint, Source, format_rates
+
+log = logging.getLogger(__name__)
+
+MATCH_WAIT_S = 0.25
+OFFSET_WINDOW_S = 2.0
+REBOOT_BACK_S = 1.0
+MSG_ID = {"LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 31, "ATTITUDE": 30, "ATTITUDE_TARGET": 83,
+          "HIL_STATE_QUATERNION": 115}
+
+
+def mavsdk_url(ep: Endpoint) -> str:
+    """The MAVSDK connection URL for an endpoint."""
+    if ep.kind == "serial":
+        return f"serial://{ep.device}:{ep.baud}"
+    host = f"[{ep.host}]" if ":" in ep.host else ep.host
+    return f"{ep.kind}://{host}:{ep.port}"
+
+
+def _forward_mavsdk_logs() -> None:
+    """Send MAVSDK's own log lines to Python logging instead of stdout."""
+    from mavsdk.logging import LogLevel, log_subscribe
+
+    mlog = logging.getLogger("mavsdk")
+    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING,
+              LogLevel.ERROR: logging.ERROR}
+
+    def handler(level, message, file, line) -> bool:
+        mlog.log(levels.get(level, logging.INFO), "%s", message)
+        return True
+
+    log_subscribe(handler)
+
+
+class ClockMap:
+    """Receiver monotonic time -> autopilot time, from (receipt, autopilot time) pairs."""
+
+    def __init__(self) -> None:
+        self._pairs: deque[tuple[float, float]] = deque()
+
+    def add(self, recv_s: float, auto_s: float) -> None:
+        self._pairs.append((recv_s, recv_s - auto_s))
+        while self._pairs and recv_s - self._pairs[0][0] > OFFSET_WINDOW_S:
+            self._pairs.popleft()
+
+    def reset(self) -> None:
+        self._pairs.clear()
+
+    def to_autopilot(self, recv_s: float) -> float | None:
+        if not self._pairs:
+            return None
+        return recv_s - min(off for _, off in self._pairs)
+
+
+class MavsdkSource(Source):
+    """Telemetry of the first autopilot MAVSDK finds; see the module docstring for time."""
+
+    name = "mavsdk"
+
+    def __init__(self, endpoint: Endpoint, *, rates_hz: dict[str, float] | None = None, position_time: str = "matched",
+                 thrust: bool = True, truth: bool = True, target_system: int | None = None,
+                 rate_report_s: float = 5.0, discover_timeout_s: float = 5.0, queue_size: int = 1024):
+        super().__init__(queue_size)
+        if position_time not in ("matched", "receiver"):
+            raise ValueError(f"position_time: expected 'matched' or 'receiver', got {position_time!r}")
+        self.endpoint, self.url = endpoint, mavsdk_url(endpoint)
+        self.rates_hz = dict(rates_hz or {})
+        self.position_time, self.want_thrust, self.want_truth = position_time, thrust, truth
+        self.target_system = target_system
+        self.rate_report_s, self.discover_timeout_s = rate_report_s, discover_timeout_s
+        self._sdk = None
+        self._tasks: list[asyncio.Task] = []
+        self._stamps: OrderedDict[tuple, float] = OrderedDict()  # LOCAL_POSITION_NED xyz -> time
+        self._pending: deque = deque()  # telemetry positions waiting for their raw message
+        self._clock = ClockMap()
+        self._last_att_s: float | None = None
+        self._ignored: dict[str, int] = {}
+        self._tel = self._direct_plugin = self._sysid = None
+
+    def describe(self) -> str:
+        return f"mavsdk {self.url} (position time: {self.position_time})"
+
+    def ignored(self) -> dict[str, int]:
+        return dict(self._ignored)
+
+    def _skip(self, why: str) -> None:
+        self._ignored[why] = self._ignored.get(why, 0) + 1
+
+    async def open(self) -> None:
+        import mavsdk
+        from mavsdk.asyncio import Configuration, Mavsdk
+
+        _forward_mavsdk_logs()
+        config = Configuration.create_with_component_type(mavsdk.ComponentType.COMPANION_COMPUTER)
+        self._sdk = Mavsdk(config)
+        await self._sdk.add_any_connection(self.url)
+        self._tasks.append(asyncio.create_task(self._run(), name="mavsdk-source"))
+        log.info("listening on %s", self.describe())
+
+    async def close(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks = []
+        if self._sdk is not None:
+            self._sdk.destroy()
+            self._sdk = None
+
+    # -- discovery and subscriptions ---------------------------------------------------------
+    async def _find_system(self):
+        waited = 0.0
+        while True:
+            if self.target_system is None:
+                system = await self._sdk.first_autopilot(timeout_s=self.discover_timeout_s)
+                if system is not None:
+                    return system
+            else:
+                for system in await self._sdk.get_systems():
+                    if await system.get_system_id() == self.target_system and await system.has_autopilot():
+                        return system
+                await asyncio.sleep(0.5)
+            waited += self.discover_timeout_s
+            if waited <= self.discover_timeout_s:
+                self._event("link", f"no autopilot yet on {self.url}; still waiting", "warning")
+
+    async def _run(self) -> None:
+        from mavsdk.asyncio.plugins.mavlink_direct.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
+
+        system = await self._find_system()
+        sysid = await system.get_system_id()
+        self._event("connected", f"vehicle: system {sysid} ({self.describe()})")
+        tel = TelemetryAsync(system)
+        direct = MavlinkDirectAsync(system) if (self.position_time == "matched" or self.want_thrust or self.want_truth) else None
+        jobs = [self._positions(tel), self._attitudes(tel), self._connection(system),
+                self._request_rates(tel, direct, sysid, "first contact")]
+        if self.position_time == "matched":
+            jobs.append(self._direct(direct, "LOCAL_POSITION_NED", self._on_local_position))
+        if self.want_thrust:
+            jobs.append(self._direct(direct, "ATTITUDE_TARGET", self._on_attitude_target))
+        if self.want_truth:
+            jobs.append(self._direct(direct, "HIL_STATE_QUATERNION", self._on_hil_state))
+        self._tel, self._direct_plugin, self._sysid = tel, direct, sysid
+        await asyncio.gather(*jobs)
+
+    async def _connection(self, system) -> None:
+        first = True
+        async for connected in system.is_connected_state():
+            if first and connected:
+                first = False
+                continue
+            first = False
+            self._event("link", "MAVSDK: vehicle " + ("connected" if connected else "disconnected (heartbeats stopped)"),
+                        "info" if connected else "warning")
+
+    async def _positions(self, tel) -> None:
+        async for pv in tel.subscribe_position_velocity_ned():
+            arrival = time.perf_counter_ns()
+            self.rates.add("position_velocity_ned")
+            p, v = pv.position, pv.velocity
+            pos = np.array([p.north_m, p.east_m, p.down_m], dtype=float)
+            ref = np.array([v.north_m_s, v.east_m_s, v.down_m_s], dtype=float)
+            if not np.isfinite(pos).all():
+                self._skip("position_velocity_ned: non-finite position")
+                continue
+            key = (p.north_m, p.east_m, p.down_m)
+            if self.position_time == "matched":
+                t = self._stamps.pop(key, None)
+                if t is None:
+                    self._pending.append((key, pos, ref, arrival, time.monotonic()))
+                    self._flush_pending()
+                    continue
+                self._emit_position(t, pos, ref, arrival)
+            else:
+                self._emit_by_clock(pos, ref, arrival, time.monotonic())
+
+    def _emit_position(self, t: float, pos, ref, arrival: int) -> None:
+        self._emit(PositionSample(t, pos, ref if np.isfinite(ref).all() else None, "LOCAL_POSITION_NED"), arrival)
+
+    def _emit_by_clock(self, pos, ref, arrival: int, recv_s: float) -> None:
+        t = self._clock.to_autopilot(recv_s)
+        if t is None:
+            self._skip("position before any attitude (no clock to map receipt onto)")
+            return
+        self._emit_position(t, pos, ref, arrival)
+
+    def _flush_pending(self) -> None:
+        """Emit waiting positions whose raw message came; time out the rest onto the receiver clock."""
+        now = time.monotonic()
+        while self._pending:
+            key, pos, ref, arrival, recv_s = self._pending[0]
+            t = self._stamps.pop(key, None)
+            if t is not None:
+                self._pending.popleft()
+                self._emit_position(t, pos, ref, arrival)
+            elif now - recv_s > MATCH_WAIT_S:
+                self._pending.popleft()
+                self.counts["positions timed by the receiver clock (no raw match)"] += 1
+                self._emit_by_clock(pos, ref, arrival, recv_s)
+            else:
+                break
+
+    async def _attitudes(self, tel) -> None:
+        async for q in tel.subscribe_attitude_quaternion():
+            arrival = time.perf_counter_ns()
+            self.rates.add("attitude_quaternion")
+            t = q.timestamp_us * 1e-6
+            quat = np.array([q.w, q.x, q.y, q.z], dtype=float)
+            n = float(np.linalg.norm(quat)) if np.isfinite(quat).all() else 0.0
+            if not 0.5 < n < 2.0:
+                self._skip("attitude_quaternion: not a unit quaternion")
+                continue
+            if self._last_att_s is not None and t < self._last_att_s - REBOOT_BACK_S:
+                self._event("reboot", f"autopilot time went back {self._last_att_s:.2f} -> {t:.2f} s: reboot",
+                            "warning", t)
+                self._clock.reset()
+                self._stamps.clear()
+                asyncio.create_task(self._request_rates(self._tel, self._direct_plugin, self._sysid, "reboot"))
+            self._last_att_s = t
+            self._clock.add(time.monotonic(), t)
+            self._emit(AttitudeSample(t, quat / n), arrival)
+
+    async def _direct(self, direct, name: str, handler) -> None:
+        async for m in direct.subscribe_message(name):
+            arrival = time.perf_counter_ns()
+            if self._sysid is not None and m.system_id != self._sysid:
+                self._skip(f"{name} from system {m.system_id} (not the target)")
+                continue
+            self.rates.add(name)
+            try:
+                fields = json.loads(m.fields_json)
+                handler(fields, arrival)
+            except (ValueError, KeyError, TypeError) as exc:
+                self._skip(f"{name}: malformed ({type(exc).__name__})")
+
+    def _on_local_position(self, f: dict, arrival: int) -> None:
+        self._stamps[(float(f["x"]), float(f["y"]), float(f["z"]))] = f["time_boot_ms"] * 1e-3
+        while len(self._stamps) > 64:
+            self._stamps.popitem(last=False)
+        self._flush_pending()
+
+    def _on_attitude_target(self, f: dict, arrival: int) -> None:
+        thrust = float(f["thrust"])
+        if not 0.0 <= thrust <= 1.0:
+            self._skip("ATTITUDE_TARGET: thrust outside 0..1")
+            return
+        self._emit(ThrustSample(f["time_boot_ms"] * 1e-3, thrust), arrival)
+
+    def _on_hil_state(self, f: dict, arrival: int) -> None:
+        vel = np.array([f["vx"], f["vy"], f["vz"]], dtype=float) * 0.01
+        self._emit(GroundTruth(f["time_usec"] * 1e-6, vel), arrival)
+
+    async def _request_rates(self, tel, direct, sysid: int, why: str) -> None:
+        """Ask for the configured rates, report the answers, then the rates measured."""
+        results = {}
+
+        async def attempt(name: str, call) -> None:
+            try:
+                await asyncio.wait_for(call, 5.0)
+                results[name] = "accepted"
+            except Exception as exc:  # TelemetryError, MavlinkDirectError, timeout
+                results[name] = f"failed ({type(exc).__name__}: {exc})"
+
+        r = self.rates_hz
+        if r.get("LOCAL_POSITION_NED", 0) > 0:
+            await attempt("LOCAL_POSITION_NED", tel.set_rate_position_velocity_ned(r["LOCAL_POSITION_NED"]))
+        if r.get("ATTITUDE_QUATERNION", 0) > 0:
+            await attempt("ATTITUDE_QUATERNION", tel.set_rate_attitude_quaternion(r["ATTITUDE_QUATERNION"]))
+        for name in ("ATTITUDE_TARGET", "HIL_STATE_QUATERNION", "ATTITUDE"):
+            if r.get(name, 0) > 0 and direct is not None:
+                await attempt(name, self._set_interval(direct, sysid, name, r[name]))
+        if results:
+            self._event("rates requested", f"({why}) " + ", ".join(f"{k} {r[k]:g} Hz {v}" for k, v in results.items()))
+        self.rates.rates()
+        await asyncio.sleep(self.rate_report_s)
+        self._event("rates measured", f"vehicle streams over {self.rate_report_s:g} s: {format_rates(self.rates.rates())}")
+
+    @staticmethod
+    async def _set_interval(direct, sysid: int, name: str, hz: float) -> None:
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"target_system": sysid, "target_component": 1, "command": 511, "confirmation": 0,
+                  "param1": MSG_ID[name], "param2": 1e6 / hz, "param3": 0, "param4": 0, "param5": 0,
+                  "param6": 0, "param7": 0}
+        ack = await direct.send_command(MavlinkMessage(message_name="COMMAND_LONG", system_id=0, component_id=0,
+                                                       target_system_id=sysid, target_component_id=1,
+                                                       fields_json=json.dumps(fields)))
+        result = json.loads(ack.fields_json).get("result") if ack.fields_json else None
+        if result != 0:
+            raise RuntimeError(f"COMMAND_ACK result {result}")

@@ -1,0 +1,416 @@
+"""MAVLink over UDP, TCP or serial, parsed with pymavlink inside asyncio (no reader threads).
+
+Bytes arrive through an ``asyncio.DatagramProtocol`` (UDP), an ``asyncio.Protocol`` (TCP, with
+reconnection) or ``loop.add_reader`` (serial); pymavlink's v2.0 parser (which also reads
+MAVLink 1 frames) turns them into messages, and ``MavlinkDecoder`` into samples stamped with the
+autopilot's own ``time_boot_ms``/``time_usec``. The source sends a HEARTBEAT every second (so
+PX4 learns this client's address), asks for the configured stream rates with
+MAV_CMD_SET_MESSAGE_INTERVAL once the vehicle is heard (again after a reboot or a silence), and
+reports the rates the vehicle actually streams.
+
+``udpout:HOST:PORT`` binds a fixed local port (``local_port``, default 14541): PX4 keeps
+answering the first address it heard, so a restarted daemon must come back on the same one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import socket
+import time
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from ..decode import MavlinkDecoder
+from ..samples import GroundTruth
+from .base import Endpoint, EndpointError, Source, format_rates
+
+log = logging.getLogger(__name__)
+
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+REBOOT_BACK_S = 1.0  # time_boot_ms going back by more than this...
+REBOOT_CONFIRM = 5  # ...for this many samples in a row is a reboot
+SILENCE_REREQUEST_S = 3.0  # after this long without the vehicle, ask for the rates again
+ACK_TIMEOUT_S = 1.0
+ACK_TRIES = 3
+_MAV_RESULT = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
+               5: "in progress", 6: "cancelled"}
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, src: "PymavlinkSource"):
+        self.src = src
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.src._on_datagram(data, addr, time.perf_counter_ns())
+
+    def error_received(self, exc: Exception) -> None:
+        self.src.counts[f"udp error: {type(exc).__name__}"] += 1
+
+
+class _Tcp(asyncio.Protocol):
+    def __init__(self, src: "PymavlinkSource"):
+        self.src = src
+        self.lost: asyncio.Future = asyncio.get_running_loop().create_future()
+
+    def data_received(self, data: bytes) -> None:
+        self.src._on_bytes(data, time.perf_counter_ns())
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.lost.done():
+            self.lost.set_result(exc)
+
+
+class PymavlinkSource(Source):
+    """Telemetry of one vehicle over a pymavlink-parsed link; see the module docstring."""
+
+    name = "pymavlink"
+
+    def __init__(self, endpoint: Endpoint, *, target_system: int | None = None, position_source: str = "auto",
+                 rates_hz: dict[str, float] | None = None, local_port: int = 14541, bind_host: str | None = None,
+                 own_system_id: int = 1, own_component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+                 rate_report_s: float = 5.0, heartbeat_s: float = 1.0, reconnect_s: float = 1.0,
+                 queue_size: int = 1024):
+        super().__init__(queue_size)
+        self.endpoint = endpoint
+        self.decoder = MavlinkDecoder(target_system, position_source)
+        self.rates_hz = dict(rates_hz or {})
+        for name in self.rates_hz:
+            if not hasattr(mavlink2, f"MAVLINK_MSG_ID_{name}"):
+                raise ValueError(f"rates: unknown MAVLink message {name!r}")
+        self.local_port, self.bind_host = local_port, bind_host
+        self.rate_report_s, self.heartbeat_s, self.reconnect_s = rate_report_s, heartbeat_s, reconnect_s
+        self.mav = self._parser(own_system_id, own_component_id)
+        self._own = (own_system_id, own_component_id)
+        self._transport: asyncio.BaseTransport | None = None
+        self._peer: tuple | None = None  # where UDP frames go
+        self._fixed_peer = False
+        self._fd: int | None = None
+        self._tasks: list[asyncio.Task] = []
+        self._rate_task: asyncio.Task | None = None
+        self._ack: asyncio.Future | None = None
+        self._closed = False
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self._last_boot_s: float | None = None
+        self._back = 0
+        self._last_heard = 0.0
+        self._connected = False
+        self._known_others: set[int] = set()
+        self._garbage_reported = 0.0
+        self.granted: dict[str, str] = {}
+
+    @staticmethod
+    def _parser(sysid: int, compid: int) -> mavlink2.MAVLink:
+        mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        mav.robust_parsing = True  # bad bytes come back as BAD_DATA instead of raising
+        return mav
+
+    def describe(self) -> str:
+        where = str(self.endpoint)
+        if self._transport is not None and self.endpoint.kind.startswith("udp"):
+            host, port = self._transport.get_extra_info("sockname")[:2]
+            where += f" (local {host}:{port})"
+        return f"pymavlink {where}"
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """The bound UDP (host, port) after ``open`` (read the port of ``udpin:...:0`` here)."""
+        if self._transport is None or not self.endpoint.kind.startswith("udp"):
+            return None
+        return self._transport.get_extra_info("sockname")[:2]
+
+    def ignored(self) -> dict[str, int]:
+        out = dict(self.decoder.ignored)
+        for sysid, n in self.decoder.other_systems.items():
+            out[f"system {sysid} (not the target)"] = n
+        return out
+
+    # -- opening and closing -----------------------------------------------------------------
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        ep = self.endpoint
+        if ep.kind == "udpin":
+            self._transport, _ = await loop.create_datagram_endpoint(lambda: _Udp(self), local_addr=(ep.host, ep.port))
+        elif ep.kind == "udpout":
+            infos = await loop.getaddrinfo(ep.host, ep.port, type=socket.SOCK_DGRAM)
+            if not infos:
+                raise EndpointError(f"{ep}: cannot resolve {ep.host!r}")
+            family, _, _, _, addr = infos[0]
+            self._peer, self._fixed_peer = addr[:2], True
+            bind = self.bind_host or ("127.0.0.1" if _is_loopback(addr[0]) else ("::" if family == socket.AF_INET6 else "0.0.0.0"))
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), local_addr=(bind, self.local_port), family=family)
+        elif ep.kind == "tcpout":
+            self._tasks.append(asyncio.create_task(self._tcp_loop(), name="pymavlink-tcp"))
+        elif ep.kind == "serial":
+            self._open_serial()
+        else:  # pragma: no cover - parse_connect rejects other kinds
+            raise EndpointError(f"{ep}: unsupported kind {ep.kind}")
+        self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name="pymavlink-heartbeat"))
+        log.info("listening on %s", self.describe())
+
+    async def close(self) -> None:
+        self._closed = True
+        tasks = self._tasks + ([self._rate_task] if self._rate_task else [])
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        self._tasks, self._rate_task = [], None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        self._close_serial()
+
+    # -- transports --------------------------------------------------------------------------
+    async def _tcp_loop(self) -> None:
+        """Connect, read until the connection drops, wait ``reconnect_s``, repeat (logged)."""
+        loop = asyncio.get_running_loop()
+        ep, failures = self.endpoint, 0
+        while not self._closed:
+            try:
+                transport, proto = await loop.create_connection(lambda: _Tcp(self), ep.host, ep.port)
+            except OSError as exc:
+                failures += 1
+                if failures == 1:
+                    self._event("link", f"tcp {ep.host}:{ep.port}: cannot connect ({exc.strerror or exc}); retrying "
+                                        f"every {self.reconnect_s:g} s", "warning")
+                await asyncio.sleep(self.reconnect_s)
+                continue
+            failures = 0
+            self._transport = transport
+            self._event("link", f"tcp connected to {ep.host}:{ep.port}")
+            exc = await proto.lost
+            self._transport = None
+            if not self._closed:
+                self._event("link", f"tcp connection to {ep.host}:{ep.port} lost ({exc or 'closed by peer'}); "
+                                    f"reconnecting", "warning")
+                await asyncio.sleep(self.reconnect_s)
+
+    def _open_serial(self) -> None:
+        import termios
+        import tty
+
+        ep = self.endpoint
+        fd = os.open(ep.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            if os.isatty(fd):
+                tty.setraw(fd)
+                attrs = termios.tcgetattr(fd)
+                speed = getattr(termios, f"B{ep.baud}", None)
+                if speed is None:
+                    raise EndpointError(f"{ep}: baud {ep.baud} not supported by termios")
+                attrs[4] = attrs[5] = speed
+                termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+        asyncio.get_running_loop().add_reader(fd, self._serial_readable)
+
+    def _close_serial(self) -> None:
+        if self._fd is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._fd)
+            except RuntimeError:  # loop already closed
+                pass
+            os.close(self._fd)
+            self._fd = None
+
+    def _serial_readable(self) -> None:
+        try:
+            data = os.read(self._fd, 65536)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            data, err = b"", exc
+        else:
+            err = None
+        if data:
+            self._on_bytes(data, time.perf_counter_ns())
+            return
+        self._close_serial()
+        self._event("link", f"serial {self.endpoint.device}: {err or 'closed'}; reopening", "warning")
+        self._tasks.append(asyncio.create_task(self._reopen_serial()))
+
+    async def _reopen_serial(self) -> None:
+        while not self._closed and self._fd is None:
+            await asyncio.sleep(self.reconnect_s)
+            try:
+                self._open_serial()
+                self._event("link", f"serial {self.endpoint.device} reopened")
+            except OSError:
+                pass
+
+    def _send(self, data: bytes) -> bool:
+        """Write one frame to the vehicle; False when there is nowhere to send yet."""
+        try:
+            if self._fd is not None:
+                os.write(self._fd, data)
+            elif self._transport is None or self._transport.is_closing():
+                return False
+            elif self.endpoint.kind.startswith("udp"):
+                if self._peer is None:
+                    return False
+                self._transport.sendto(data, self._peer)
+            else:
+                self._transport.write(data)
+        except OSError as exc:
+            self.counts[f"send error: {type(exc).__name__}"] += 1
+            return False
+        self.counts["frames sent"] += 1
+        return True
+
+    def _send_msg(self, msg) -> bool:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return self._send(buf)
+
+    # -- receiving ---------------------------------------------------------------------------
+    def _on_datagram(self, data: bytes, addr, arrival_ns: int) -> None:
+        self.counts["datagrams"] += 1
+        if self._fixed_peer and (addr[0], addr[1]) != (self._peer[0], self._peer[1]):
+            self.counts["datagrams from an unexpected address"] += 1
+            return
+        good = self._on_bytes(data, arrival_ns)
+        if self.mav.buf_len() > 0:  # a datagram holds whole frames: the rest of this one is not coming
+            self.counts["truncated frames"] += 1
+            self._garbage("a datagram ending mid-frame")
+            self.mav.buf, self.mav.buf_index = bytearray(), 0
+            self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        if good and not self._fixed_peer:
+            self._peer = addr  # udpin: answer whoever sent MAVLink last
+
+    def _on_bytes(self, data: bytes, arrival_ns: int) -> bool:
+        """Parse a chunk and emit its samples; True if it held at least one good frame."""
+        self.counts["bytes"] += len(data)
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink raises on some malformed input even when robust
+            self.counts[f"parser error: {type(exc).__name__}"] += 1
+            self.mav = self._parser(*self._own)
+            self._garbage(f"parser error ({exc})")
+            return False
+        good = False
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.counts["bad frames"] += 1
+                self.decoder.decode(msg)
+                self._garbage("malformed MAVLink data")
+                continue
+            good = True
+            self._on_message(msg, arrival_ns)
+        return good
+
+    def _garbage(self, what: str) -> None:
+        now = time.monotonic()
+        if now - self._garbage_reported > 10.0:
+            self._garbage_reported = now
+            self._event("bad data", f"{what} on {self.endpoint}: ignored (counted)", "warning")
+
+    def _on_message(self, msg, arrival_ns: int) -> None:
+        self.counts["frames"] += 1
+        sample = self.decoder.decode(msg)
+        target = self.decoder.target_system
+        src = msg.get_srcSystem()
+        if target is None or src != target:
+            if target is not None and src not in self._known_others and src != self._own[0]:
+                self._known_others.add(src)
+                self._event("other system", f"MAVLink from system {src} ignored (target is {target}); counted",
+                            "warning")
+            if sample is not None:
+                self._emit(sample, arrival_ns)
+            return
+        self._track(msg)
+        if sample is not None:
+            if not isinstance(sample, GroundTruth):
+                self._check_time(sample.t_s)
+            self._emit(sample, arrival_ns)
+
+    def _check_time(self, t: float) -> None:
+        """A reboot is the autopilot time going back and staying back for REBOOT_CONFIRM samples
+        (one stale or forged frame is not a reboot)."""
+        last = self._last_boot_s
+        if last is None or t >= last - REBOOT_BACK_S:
+            self._back = 0
+            self._last_boot_s = t if last is None else max(last, t)
+            return
+        self._back += 1
+        if self._back >= REBOOT_CONFIRM:
+            self._event("reboot", f"autopilot time went back {last:.2f} -> {t:.2f} s: reboot", "warning", t)
+            self._last_boot_s, self._back = t, 0
+            self._start_rate_requests("reboot")
+
+    def _track(self, msg) -> None:
+        """Per-vehicle bookkeeping: connection, lost frames, reboots, acks, measured rates."""
+        name = msg.get_type()
+        self.rates.add(name)
+        now = time.monotonic()
+        silent = self._connected and now - self._last_heard > SILENCE_REREQUEST_S
+        self._last_heard = now
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        seq = msg.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            if 0 < gap < 128:  # larger: a reordered or repeated frame
+                self.counts["sequence gaps (frames lost, or forged)"] += gap
+        self._last_seq[key] = seq
+        if not self._connected:
+            self._connected = True
+            self._event("connected", f"vehicle: system {key[0]} ({self.describe()})")
+            self._start_rate_requests("first contact")
+        elif silent:
+            self._start_rate_requests("link back after silence")
+        if name == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if self._ack is not None and not self._ack.done():
+                self._ack.set_result(msg.result)
+
+    # -- periodic jobs -----------------------------------------------------------------------
+    async def _heartbeat_loop(self) -> None:
+        hb = self.mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
+                                       0, 0, mavlink2.MAV_STATE_ACTIVE)
+        while True:
+            try:
+                self._send_msg(hb)
+            except Exception as exc:  # keep beating whatever one send did
+                self.counts[f"heartbeat error: {type(exc).__name__}"] += 1
+            await asyncio.sleep(self.heartbeat_s)
+
+    def _start_rate_requests(self, why: str) -> None:
+        if self._rate_task is not None:
+            self._rate_task.cancel()
+        self._rate_task = asyncio.get_running_loop().create_task(self._request_rates(why), name="pymavlink-rates")
+
+    async def _request_rates(self, why: str) -> None:
+        """SET_MESSAGE_INTERVAL for each configured rate (retried until acked), then measure."""
+        target = self.decoder.target_system or 1
+        granted = {}
+        for name, hz in self.rates_hz.items():
+            if hz <= 0:
+                continue
+            msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
+            cmd = self.mav.command_long_encode(target, 0, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            result = "no answer"
+            for _ in range(ACK_TRIES):
+                self._ack = asyncio.get_running_loop().create_future()
+                self._send_msg(cmd)
+                try:
+                    code = await asyncio.wait_for(self._ack, ACK_TIMEOUT_S)
+                except TimeoutError:
+                    continue
+                result = _MAV_RESULT.get(code, f"result {code}")
+                break
+            granted[name] = f"{hz:g} Hz {result}"
+        self.granted = granted
+        if granted:
+            self._event("rates requested", f"({why}) " + ", ".join(f"{k} {v}" for k, v in granted.items()))
+        self.rates.rates()  # restart the measuring window
+        await asyncio.sleep(self.rate_report_s)
+        self._event("rates measured", f"vehicle streams over {self.rate_report_s:g} s: {format_rates(self.rates.rates())}")
+
+
+def _is_loopback(host: str) -> bool:
+    return host.startswith("127.") or host == "::1"
+

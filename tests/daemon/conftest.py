@@ -1,0 +1,121 @@
+"""Shared helpers of the daemon tests: an in-process plant, a collecting sink, scoring."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service.daemon import Daemon
+from service.estimator import Estimator, EstimateColumns
+from service.scoring import rmse, truth_at
+from sitl_plant.cli import PlantOptions, PlantRunner
+
+
+class Collect:
+    """Test double of a sink: keeps everything it is given."""
+
+    def __init__(self) -> None:
+        self.estimates: list = []
+        self.truths: list = []
+        self.events: list[tuple[str, str]] = []
+        self.closed = 0
+
+    def estimate(self, est, wall_s: float) -> None:
+        self.estimates.append(est)
+
+    def truth(self, gt) -> None:
+        self.truths.append(gt)
+
+    def event(self, text: str, level: str = "info", t_s=None) -> None:
+        self.events.append((level, text))
+
+    def close(self) -> None:
+        self.closed += 1
+
+    def texts(self) -> str:
+        return "\n".join(t for _, t in self.events)
+
+
+def split_epochs(items, back_s: float = 1.0) -> list[list]:
+    """Split a time-ordered stream where time goes back by more than back_s (a reboot)."""
+    out, last = [[]], None
+    for it in items:
+        if last is not None and it.t_s < last - back_s:
+            out.append([])
+        out[-1].append(it)
+        last = it.t_s
+    return out
+
+
+def velocity_errors(estimates, truths) -> tuple[np.ndarray, np.ndarray]:
+    """(t, |v_est - v_truth|) per estimate, truth interpolated at the estimate times (NaN outside)."""
+    cols = EstimateColumns.from_estimates(estimates)
+    tt = np.array([g.t_s for g in truths])
+    tv = np.array([g.vel_ned for g in truths]).reshape(-1, 3)
+    ref = truth_at(cols.t_s, tt, tv)
+    return cols.t_s, np.linalg.norm(cols.vel_ned - ref, axis=1)
+
+
+def rmse_after(estimates, truths, after_s: float) -> float | None:
+    """Velocity RMSE against truth over estimates later than after_s past the first one."""
+    cols = EstimateColumns.from_estimates(estimates)
+    tt = np.array([g.t_s for g in truths])
+    tv = np.array([g.vel_ned for g in truths]).reshape(-1, 3)
+    ref = truth_at(cols.t_s, tt, tv)
+    return rmse(cols.vel_ned, ref, cols.t_s >= cols.t_s[0] + after_s)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Plant:
+    """An in-process sitl_plant run in a thread; ``stop()`` joins it."""
+
+    def __init__(self, out: str, speed: float = 4.0, duration_s: float = 60.0, seed: int = 1, **kw):
+        self.runner = PlantRunner(PlantOptions(scenario="figure8", out=out, speed=speed, duration_s=duration_s,
+                                               seed=seed, **kw))
+        self.runner.open()
+        self.thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> int:
+        return self.runner.local_address[1]
+
+    def start(self) -> "Plant":
+        self.thread = self.runner.start()
+        return self
+
+    def stop(self) -> None:
+        self.runner.stop()
+        if self.thread is not None:
+            self.thread.join(timeout=10.0)
+            assert not self.thread.is_alive(), "plant thread did not stop"
+
+
+def run_daemon(source, sinks, duration_s: float, paper: bool = False, **kw):
+    """Run a Daemon for duration_s (no signal handlers) and return (daemon, summary)."""
+    daemon = Daemon(source, Estimator(paper=paper), sinks, **kw)
+    summary = asyncio.run(asyncio.wait_for(daemon.run(duration_s, install_signals=False), duration_s + 30.0))
+    return daemon, summary
+
+
+@pytest.fixture
+def collect() -> Collect:
+    return Collect()
+
+
+def wait_until(pred, timeout_s: float, step_s: float = 0.05) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step_s)
+    return pred()

@@ -1,0 +1,77 @@
+"""Acceptance (a), (b): plant -> daemon over loopback -> sinks; velocity RMSE against truth."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from service.sources.base import parse_connect
+from service.sources.mavsdk_source import MavsdkSource
+from service.sources.pymavlink_source import PymavlinkSource
+
+from conftest import Collect, Plant, free_udp_port, rmse_after, run_daemon
+
+pytestmark = pytest.mark.network
+
+RATES = {"LOCAL_POSITION_NED": 30.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 10.0}
+SPEED = 4.0
+FLIGHT_S = 34.0  # sim seconds: 20 s to converge, then scored
+
+
+def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
+    from service.sinks.rerun_sink import RerunSink
+
+    port = free_udp_port()
+    plant = Plant(f"udpout:127.0.0.1:{port}", speed=SPEED, duration_s=FLIGHT_S + 4)
+    collect = Collect()
+    rrd = tmp_path / "run.rrd"
+    source = PymavlinkSource(parse_connect(f"udpin://127.0.0.1:{port}"), rates_hz=RATES, rate_report_s=2.0)
+    plant.start()
+    try:
+        daemon, summary = run_daemon(source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / SPEED + 1.0)
+    finally:
+        plant.stop()
+    err = rmse_after(collect.estimates, collect.truths, 20.0)
+    ref = rmse_after_ref(collect)
+    print(f"pymavlink e2e: {summary.estimates} estimates, RMSE after 20 s {err:.4f} m/s (EKF reference {ref:.4f})")
+    assert err is not None and math.isfinite(err)
+    assert 0.01 < err < 0.25, err
+    assert summary.estimates > 0.9 * 30 * FLIGHT_S * 0.9
+    assert summary.sink_errors == {} and summary.queue_drops == 0
+    texts = collect.texts()
+    assert "rates requested" in texts and "accepted" in texts and "rates measured" in texts
+    assert collect.closed == 1
+    assert rrd.stat().st_size > 10_000
+
+
+def rmse_after_ref(collect) -> float:
+    import numpy as np
+
+    from service.estimator import EstimateColumns
+    from service.scoring import rmse, truth_at
+
+    cols = EstimateColumns.from_estimates(collect.estimates)
+    tt = np.array([g.t_s for g in collect.truths])
+    tv = np.array([g.vel_ned for g in collect.truths])
+    return rmse(cols.ref_vel_ned, truth_at(cols.t_s, tt, tv), cols.t_s >= cols.t_s[0] + 20.0)
+
+
+@pytest.mark.parametrize("position_time", ["matched"])
+def test_mavsdk_source_end_to_end(position_time):
+    plant = Plant("udpin:127.0.0.1:0", speed=SPEED, duration_s=FLIGHT_S + 8)
+    collect = Collect()
+    source = MavsdkSource(parse_connect(f"udpout://127.0.0.1:{plant.port}"), rates_hz=RATES,
+                          position_time=position_time, rate_report_s=2.0)
+    plant.start()
+    try:
+        daemon, summary = run_daemon(source, [collect], FLIGHT_S / SPEED + 2.0)
+    finally:
+        plant.stop()
+    err = rmse_after(collect.estimates, collect.truths, 20.0)
+    print(f"mavsdk e2e ({position_time}): {summary.estimates} estimates, RMSE after 20 s {err:.4f} m/s, "
+          f"source {summary.source}, ignored {summary.ignored}")
+    assert err is not None and math.isfinite(err)
+    assert 0.01 < err < 0.25, err
+    assert summary.samples.get("ThrustSample", 0) > 0 and summary.samples.get("GroundTruth", 0) > 0
+    assert "rates requested" in collect.texts()

@@ -1,0 +1,204 @@
+"""Acceptance (c): a refused viewer, a silent link, a reboot, garbage on the link: the daemon keeps
+running, says what happened, and the estimates recover within 5 s of good data."""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from service.sources.base import parse_connect
+from service.sources.pymavlink_source import PymavlinkSource
+
+from conftest import Collect, Plant, free_udp_port, rmse_after, run_daemon, split_epochs, velocity_errors
+
+pytestmark = pytest.mark.network
+
+RATES = {"LOCAL_POSITION_NED": 30.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 10.0}
+RECOVERED_MPS = 0.5
+
+
+class Relay:
+    """Loopback UDP relay plant <-> daemon that can go silent, and inject datagrams toward the daemon."""
+
+    def __init__(self, daemon_port: int, garbage=None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.daemon = ("127.0.0.1", daemon_port)
+        self.plant: tuple | None = None
+        self.paused = threading.Event()
+        self.garbage = garbage  # callable(n) -> list[bytes] injected before the n-th datagram
+        self.forwarded = self.injected = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        n = 0
+        while not self._stop.is_set():
+            if not select.select([self.sock], [], [], 0.05)[0]:
+                continue
+            data, addr = self.sock.recvfrom(65535)
+            if self.paused.is_set():
+                continue
+            if addr == self.daemon:
+                if self.plant is not None:
+                    self.sock.sendto(data, self.plant)
+                continue
+            self.plant = addr
+            n += 1
+            if self.garbage is not None:
+                for junk in self.garbage(n):
+                    self.sock.sendto(junk, self.daemon)
+                    self.injected += 1
+            self.sock.sendto(data, self.daemon)
+            self.forwarded += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=5.0)
+        self.sock.close()
+
+
+def _source(port: int, **kw) -> PymavlinkSource:
+    return PymavlinkSource(parse_connect(f"udpin://127.0.0.1:{port}"), rates_hz=RATES, rate_report_s=2.0, **kw)
+
+
+def _recovered_after(estimates, truths, t_back: float) -> tuple[float, float]:
+    """(max error over [t_back + 5 s, end], seconds of scored data there)."""
+    t, err = velocity_errors(estimates, truths)
+    window = (t >= t_back + 5.0) & np.isfinite(err)
+    assert window.sum() > 30, "too little data after recovery to score"
+    return float(np.max(err[window])), float(t[window][-1] - t[window][0])
+
+
+def test_rerun_viewer_refusing_connections_does_not_stop_estimation():
+    from service.sinks.rerun_sink import RerunSink
+
+    closed = free_udp_port()  # nothing listens on this TCP port either (loopback, just probed)
+    port = free_udp_port()
+    plant = Plant(f"udpout:127.0.0.1:{port}", speed=4.0, duration_s=40.0)
+    collect = Collect()
+    viewer = RerunSink(f"connect:rerun+http://127.0.0.1:{closed}/proxy")
+    plant.start()
+    try:
+        daemon, summary = run_daemon(_source(port), [viewer, collect], 26.0 / 4.0)
+    finally:
+        plant.stop()
+    err = rmse_after(collect.estimates, collect.truths, 20.0)
+    print(f"refused viewer: {summary.estimates} estimates, RMSE {err:.3f}, sink errors {summary.sink_errors}, "
+          f"rerun errors {dict(viewer.errors)}")
+    assert summary.estimates > 500
+    assert err is not None and err < 0.25
+    assert collect.closed == 1
+
+
+def test_link_silent_for_10_s_then_back():
+    port = free_udp_port()
+    relay = Relay(port)
+    plant = Plant(f"udpout:127.0.0.1:{relay.port}", speed=2.0, duration_s=80.0)
+    collect = Collect()
+    pause = {}
+
+    def silence():
+        time.sleep(5.0)
+        relay.paused.set()
+        pause["t0"] = time.monotonic()
+        time.sleep(10.0)
+        relay.paused.clear()
+
+    th = threading.Thread(target=silence, daemon=True)
+    plant.start()
+    th.start()
+    try:
+        daemon, summary = run_daemon(_source(port), [collect], 5.0 + 10.0 + 5.5, link_timeout_s=2.0)
+    finally:
+        plant.stop()
+        relay.close()
+    t = np.array([e.t_s for e in collect.estimates])
+    gaps = np.diff(t)
+    i = int(np.argmax(gaps))
+    assert gaps[i] > 15.0, f"no silence seen in the estimates (largest gap {gaps[i]:.2f} s)"
+    t_back = t[i + 1]
+    worst, span = _recovered_after(collect.estimates, collect.truths, t_back)
+    texts = collect.texts()
+    print(f"silence: gap {gaps[i]:.1f} s sim, max error from 5 s after return {worst:.3f} m/s over {span:.1f} s; "
+          f"counts {summary.estimator}")
+    assert summary.link_losses == 1 and "link lost" in texts and "link back after" in texts
+    assert 9.0 < summary.longest_outage_s < 13.0
+    assert summary.estimator.get("restart: gap", 0) >= 1
+    assert worst < RECOVERED_MPS
+
+
+def test_autopilot_reboot_time_goes_back():
+    port = free_udp_port()
+    collect = Collect()
+    first = Plant(f"udpout:127.0.0.1:{port}", speed=2.0, duration_s=60.0, seed=1)
+
+    def reboot():
+        time.sleep(6.0)
+        first.stop()  # the autopilot goes away...
+        time.sleep(0.5)
+        Plant(f"udpout:127.0.0.1:{port}", speed=2.0, duration_s=(8.0 - 0.5) * 2.0, seed=2).start()  # ...and boots again
+
+    first.start()
+    th = threading.Thread(target=reboot, daemon=True)
+    th.start()
+    daemon, summary = run_daemon(_source(port), [collect], 6.0 + 8.0)
+    th.join(timeout=5.0)
+    epochs = split_epochs(collect.estimates)
+    truth_epochs = split_epochs(collect.truths)
+    assert len(epochs) == 2 and len(truth_epochs) == 2, "expected one reboot"
+    worst, span = _recovered_after(epochs[1], truth_epochs[1], epochs[1][0].t_s)
+    texts = collect.texts()
+    print(f"reboot: epochs {[len(e) for e in epochs]}, max error from 5 s after {worst:.3f} over {span:.1f} s, "
+          f"counts {summary.estimator}")
+    assert summary.estimator.get("reset: time went back (reboot)", 0) == 1
+    assert "reboot" in texts and texts.count("rates requested") >= 2
+    assert worst < RECOVERED_MPS
+
+
+def _garbage(n: int) -> list[bytes]:
+    """Every 5th datagram: random bytes, a truncated frame, a frame with a bad CRC, a NaN position from
+    the vehicle (valid frame, stale time), a MAVLink 1 frame from another system, an empty datagram."""
+    if n % 5:
+        return []
+    rng = np.random.default_rng(n)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    good = mav.attitude_encode(1000, 0.1, 0.1, 0.1, 0, 0, 0).pack(mav)
+    bad_crc = good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]])
+    nan_pos = mav.local_position_ned_encode(n * 10, float("nan"), 0.0, 0.0, 0, 0, 0).pack(mav)
+    other = mavlink2.MAVLink(None, srcSystem=42, srcComponent=1)
+    mav1 = other.heartbeat_encode(6, 8, 0, 0, 4).pack(other, force_mavlink1=True)  # a GCS, MAVLink 1
+    return [rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes(), good[: len(good) // 2],
+            bad_crc, nan_pos, mav1, b"", struct.pack("<B", 0xFD) * 7]
+
+
+def test_garbage_datagrams_mixed_into_the_stream():
+    port = free_udp_port()
+    relay = Relay(port, garbage=_garbage)
+    plant = Plant(f"udpout:127.0.0.1:{relay.port}", speed=4.0, duration_s=40.0)
+    collect = Collect()
+    plant.start()
+    try:
+        daemon, summary = run_daemon(_source(port), [collect], 26.0 / 4.0)
+    finally:
+        plant.stop()
+        relay.close()
+    err = rmse_after(collect.estimates, collect.truths, 20.0)
+    print(f"garbage: {relay.injected} junk datagrams, RMSE {err:.3f}; source {summary.source}; ignored {summary.ignored}")
+    assert relay.injected > 1000
+    assert summary.source["bad frames"] > 100
+    assert summary.ignored.get("LOCAL_POSITION_NED: non-finite position", 0) > 50
+    assert summary.ignored.get("system 42 (not the target)", 0) > 50
+    assert "bad data" in collect.texts() and "system 42" in collect.texts()
+    assert summary.estimates > 500
+    assert err is not None and err < 0.25

@@ -1,0 +1,97 @@
+"""Replay of the public logs in ../shared/data/logs (see its README): PX4 ULogs and an ArduPilot
+SITL tlog, each with the trap it was chosen for; plus damaged copies of a ULog."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.estimator import Estimator
+from service.replay.run import replay_file
+from service.replay.tlog_reader import TlogSource
+from service.replay.ulog_reader import UlogSource
+
+LOGS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs"
+CORRUPTED = LOGS / "px4_real_flight__corrupted.ulg"
+XY_INVALID = LOGS / "px4_real_stabilized_no_gps__xy_invalid.ulg"
+ARDUPILOT = LOGS / "ardupilot_sitl_quadplane__simstate.tlog"
+BENCH = LOGS / "px4_bench__sample_log_small.ulg"
+
+
+@pytest.fixture(autouse=True)
+def _logs_present():
+    assert LOGS.is_dir(), f"{LOGS} missing: the public logs folder sits beside the checkout (CI has it)"
+
+
+def _estimates(src):
+    est = Estimator()
+    return [e for s in src if (e := est.push(s)) is not None], est
+
+
+def test_corrupted_real_flight_rejects_the_spike_and_the_bad_reference():
+    rep = replay_file(CORRUPTED)
+    assert rep.error.startswith("damaged ULog: no subscription found for message id"), rep.error
+    assert rep.samples_used > 900 and 94 < rep.duration_s < 96
+    assert rep.skipped["vehicle_local_position: xy_valid=0 (horizontal position invalid)"] == 10
+    bad_ref = [k for k in rep.noted if "ref_lat/ref_lon changed with the same ref_timestamp" in k]
+    assert bad_ref and rep.noted[bad_ref[0]] > 400  # about half the rows carry the other ref_lat
+    assert rep.resets == {}  # the bogus reference does not restart anything
+    est, e = _estimates(UlogSource(CORRUPTED))
+    y = np.array([x.meas_pos_ned[1] for x in est])
+    k = int(np.argmax(y))
+    assert y[k] > 500  # the 513 m spike reached the observer as a measurement...
+    assert e.observer.counters.gated >= 1
+    v = np.array([x.vel_ned for x in est])
+    assert np.abs(v[k - 1 : k + 3, :2]).max() < 2.0  # ...and did not move the horizontal velocity
+    assert abs(est[k].pos_ned[1] - y[k - 1]) < 1.0  # nor the model's position
+    # the baseline has no gate: the spike shows in its RMSE, not in the observer's
+    assert rep.kf_cv_rmse_vs_log_mps > 10 * rep.rmse_vs_log_mps
+
+
+def test_xy_invalid_positions_never_feed_the_observer():
+    rep = replay_file(XY_INVALID)
+    assert rep.samples_used == 0
+    assert rep.skipped == {"vehicle_local_position: xy_valid=0 (horizontal position invalid)": 926}
+    assert rep.error == ("no usable position samples (926 skipped: vehicle_local_position: xy_valid=0 "
+                         "(horizontal position invalid))")
+
+
+def test_ardupilot_sitl_time_from_time_boot_ms_and_simstate_truth():
+    src = TlogSource(ARDUPILOT)
+    pos = [s for s in src if type(s).__name__ == "PositionSample"]
+    t = np.array([s.t_s for s in pos])
+    # recorder stamps come in 1 s bursts; the autopilot clock steps evenly (~4 Hz), one step back
+    assert np.median(np.diff(t)) == pytest.approx(0.24, abs=0.01)
+    assert (np.diff(t) < 0).sum() == 1
+    rep = replay_file(ARDUPILOT)
+    assert rep.error is None, rep.error
+    assert rep.truth_source.startswith("SIMSTATE")
+    assert rep.resets == {"reset: time went back (reboot)": 1}
+    assert 200 < rep.duration_s < 210 and rep.samples_used > 790
+    assert rep.rmse_vs_truth_mps is not None and rep.rmse_vs_log_mps is not None
+    truth_t, truth_v = src.finish()["truth"]
+    ref = np.array([s.ref_vel_ned for s in pos])
+    # the SIMSTATE-derived truth agrees with ArduPilot's own EKF velocity (median, horizontal)
+    from service.scoring import truth_at
+
+    tv = truth_at(t[10:], truth_t, truth_v, max_gap_s=0.6)
+    ok = np.isfinite(tv[:, 0])
+    assert ok.sum() > 500
+    assert np.median(np.linalg.norm(tv[ok, :2] - ref[10:][ok, :2], axis=1)) < 1.0
+
+
+def test_long_bench_log_finishes():
+    rep = replay_file(BENCH)
+    assert rep.frames > 1900  # every row of the used topics read
+    assert rep.samples_used == 0 and "xy_valid=0" in rep.error  # bench log: no horizontal fix
+
+
+def test_truncated_ulog_keeps_what_came_before(tmp_path):
+    data = CORRUPTED.read_bytes()
+    cut = tmp_path / "cut.ulg"
+    cut.write_bytes(data[: len(data) // 2])
+    rep = replay_file(cut)
+    assert rep.error is not None and rep.samples_used > 100
+    assert rep.duration_s < replay_file(CORRUPTED).duration_s

@@ -1,0 +1,126 @@
+"""CsvSink and write_csv: columns, rows, truth interpolation, empty cells, flushing; JsonlSink lines."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+
+from service.estimator import Estimate, EstimateColumns
+from service.samples import GroundTruth
+from service.sinks.csv_sink import CSV_COLUMNS, CsvSink, write_csv
+from service.sinks.jsonl_sink import JsonlSink
+
+
+def est(t: float, v=(1.0, 2.0, 3.0), ref=(0.5, 0.25, -1.0), w=(3.0, 4.0, 0, 0, 0, 0)) -> Estimate:
+    z = np.zeros(3)
+    return Estimate(t_s=t, vel_ned=np.array(v, float), pos_ned=z, meas_pos_ned=z, weights=np.array(w, float),
+                    residual=z, innovation=z, ref_vel_ned=None if ref is None else np.array(ref, float))
+
+
+def rows(path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def truth_line(t: float) -> np.ndarray:
+    """A truth velocity linear in time, so interpolation is exact."""
+    return np.array([t, 2 * t, -t])
+
+
+def test_columns_and_interpolated_truth(tmp_path):
+    p = tmp_path / "live.csv"
+    sink = CsvSink(p)
+    for k in range(40):  # truth at 100 Hz from t=1.0, estimates at 30 Hz from 1.005 (between truth samples)
+        sink.truth(GroundTruth(1.0 + 0.01 * k, truth_line(1.0 + 0.01 * k)))
+    for k in range(10):
+        sink.estimate(est(1.005 + 0.033 * k, ref=None if k == 2 else (0.5, 0.25, -1.0)), 0.0)
+    sink.close()
+    got = rows(p)
+    assert list(got[0].keys()) == list(CSV_COLUMNS)
+    assert len(got) == 10
+    for k, r in enumerate(got):
+        t = 1.005 + 0.033 * k
+        assert float(r["time_s"]) == round(t, 6)
+        assert (float(r["vn_mps"]), float(r["ve_mps"]), float(r["vd_mps"])) == (1.0, 2.0, 3.0)
+        assert float(r["w_norm"]) == 5.0
+        if t <= 1.39:  # bracketed by truth samples
+            np.testing.assert_allclose([float(r[c]) for c in ("true_vn_mps", "true_ve_mps", "true_vd_mps")],
+                                       truth_line(t), rtol=1e-7)
+        else:
+            assert r["true_vn_mps"] == r["true_ve_mps"] == r["true_vd_mps"] == ""
+    assert got[2]["ref_vn_mps"] == got[2]["ref_ve_mps"] == got[2]["ref_vd_mps"] == ""
+    assert float(got[3]["ref_vd_mps"]) == -1.0
+
+
+def test_rows_wait_for_truth_then_hold_time(tmp_path):
+    p = tmp_path / "wait.csv"
+    sink = CsvSink(p, hold_s=0.5, flush_s=0.0)  # flush_s=0: every release reaches the file
+    sink.truth(GroundTruth(0.0, truth_line(0.0)))
+    sink.estimate(est(0.05), 0.0)
+    assert sink.rows == 0  # no truth at or after 0.05 yet
+    sink.truth(GroundTruth(0.1, truth_line(0.1)))
+    assert sink.rows == 1
+    assert len(rows(p)) == 1 and abs(float(rows(p)[0]["true_ve_mps"]) - 0.1) < 1e-9  # flushed, interpolated
+    sink.estimate(est(0.2), 0.0)  # truth has stopped: held until 0.5 s of autopilot time passed
+    sink.estimate(est(0.6), 0.0)
+    assert sink.rows == 1
+    sink.estimate(est(0.71), 0.0)
+    assert sink.rows == 2
+    assert rows(p)[1]["true_vn_mps"] == ""  # nothing brackets 0.2 within 0.25 s
+    sink.close()
+    sink.close()
+    assert [float(r["time_s"]) for r in rows(p)] == [0.05, 0.2, 0.6, 0.71]
+
+
+def test_live_sink_equals_write_csv(tmp_path):
+    rng = np.random.default_rng(1)
+    ests = [est(2.0 + 0.02 * k, v=rng.normal(size=3), ref=None if k % 5 == 0 else rng.normal(size=3),
+                w=rng.normal(size=6)) for k in range(200)]
+    truth_t = 2.0 + 0.007 * np.arange(500)
+    truth_vel = np.column_stack([np.sin(truth_t), np.cos(truth_t), truth_t])
+    live = tmp_path / "live.csv"
+    sink = CsvSink(live)
+    j = 0
+    for e in ests:  # interleaved as a live link would deliver them
+        while j < len(truth_t) and truth_t[j] <= e.t_s + 0.03:
+            sink.truth(GroundTruth(float(truth_t[j]), truth_vel[j]))
+            j += 1
+        sink.estimate(e, 0.0)
+    sink.close()
+    batch = tmp_path / "batch.csv"
+    assert write_csv(batch, EstimateColumns.from_estimates(ests), truth_t, truth_vel) == 200
+    assert live.read_text() == batch.read_text()
+
+
+def test_write_csv_without_truth_leaves_truth_empty(tmp_path):
+    p = tmp_path / "none.csv"
+    write_csv(p, EstimateColumns.from_estimates([est(1.0), est(1.1)]), [], np.zeros((0, 3)))
+    got = rows(p)
+    assert len(got) == 2 and all(r["true_vd_mps"] == "" for r in got)
+
+
+def test_write_failure_is_counted_not_raised(tmp_path):
+    sink = CsvSink(tmp_path / "x.csv")
+    sink._f.close()  # the file going away under the sink (like a full or lost disk)
+    for k in range(5):
+        sink.estimate(est(k * 1.0), 0.0)
+    sink.close()
+    assert sink.errors["write"] >= 1
+
+
+def test_jsonl_lines(tmp_path):
+    p = tmp_path / "e.jsonl"
+    sink = JsonlSink(p)
+    e = est(1.5, ref=None)
+    sink.estimate(e, 100.0)
+    sink.truth(GroundTruth(1.5, np.array([1.0, np.nan, 0.0])))
+    sink.event("link lost", level="warning", t_s=1.6)
+    sink.close()
+    lines = [json.loads(x) for x in p.read_text().splitlines()]
+    assert [d["type"] for d in lines] == ["estimate", "truth", "event"]
+    assert lines[0]["weights"] == [3.0, 4.0, 0, 0, 0, 0] and lines[0]["w_norm"] == 5.0
+    assert lines[0]["ref_vel_ned"] is None and lines[0]["vel_ned"] == [1.0, 2.0, 3.0]
+    assert lines[1]["vel_ned"] == [1.0, None, 0.0]
+    assert lines[2] == {**lines[2], "text": "link lost", "level": "warning", "t_s": 1.6}

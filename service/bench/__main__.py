@@ -1,4 +1,4 @@
-"""``python -m service.bench {accuracy,speed}``: print benchmark figures (see docs/BENCHMARKS.md)."""
+"""``python -m service.bench {accuracy,speed,latency}``: print benchmark figures (see docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
@@ -36,6 +36,13 @@ def cmd_speed(args) -> int:
     return 0
 
 
+def cmd_latency(args) -> int:
+    from .latency import run_latency
+
+    run_latency(duration_s=args.duration, rate_hz=args.rate, rerun=args.rerun, paper=args.paper)
+    return 0
+
+
 def main(argv=None) -> int:
     p = OneLineParser(prog="scripts/bench", description="Benchmarks of pi-observer; figures go into docs/BENCHMARKS.md.")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="BENCH")
@@ -58,6 +65,12 @@ def main(argv=None) -> int:
     r.add_argument("--messages", type=int, default=200_000, help="frames in the benchmark tlog (default 200000)")
     r.add_argument("--json", action="store_true", help="print the figures as one JSON line, last")
     r.set_defaults(func=cmd_replay_bench)
+    lat = sub.add_parser("latency", help="daemon latency datagram -> sinks at 250 Hz, CPU share, queue depth")
+    lat.add_argument("--duration", type=positive_float, default=60.0, help="seconds measured (default 60)")
+    lat.add_argument("--rate", type=positive_float, default=250.0, help="plant stream rate in Hz (default 250)")
+    lat.add_argument("--no-rerun", dest="rerun", action="store_false", help="no Rerun sink (default: save to a temp .rrd)")
+    lat.add_argument("--paper", action="store_true", help="also run the paper's literal observer")
+    lat.set_defaults(func=cmd_latency)
     args = p.parse_args(argv)
     return args.func(args)
 

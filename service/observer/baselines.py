@@ -114,7 +114,7 @@ def oracle_kf(W_true: np.ndarray, q, r_m: float, batch: int = 1, config: FlightC
     cfg = FlightConfig(**{**base.__dict__, "position_noise_m": r_m, "process_noise": 1.0})
     obs = FlightObserver(cfg, batch=batch, adapt=False)
     obs.set_weights(W_true)
-    obs.process_noise = q[:, None]
+    obs.process_noise = np.ascontiguousarray(q, dtype=float)
     return obs
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _flight_kernel as _k
 from .filters import characteristic_coefficients
 
 AXES = ("north", "east", "down")
@@ -119,7 +120,7 @@ def model_coefficients(W: np.ndarray, gravity: float) -> tuple[np.ndarray, np.nd
 
 
 class ModalDiscretisation:
-    """Exact discretisation of the companion filter for many intervals at once (distinct poles).
+    """Exact discretisation of the companion filter (distinct poles), in modal form.
 
     Zero-order hold (Gamma0) plus first-order hold (Gamma1) for inputs that vary linearly
     between samples: x+ = Ad x + Gamma0 u_k + Gamma1 (u_{k+1} - u_k).
@@ -127,40 +128,18 @@ class ModalDiscretisation:
 
     def __init__(self, poles):
         self.lam = np.asarray(poles, dtype=complex)
-        coeffs = characteristic_coefficients(self.lam)
-        self.l = coeffs
+        self.l = characteristic_coefficients(self.lam)
         n = self.lam.size
-        self.V = np.vander(self.lam, n, increasing=True).T  # columns [1, lam, lam^2, ...]
+        self.V = np.vander(self.lam, n, increasing=True).T.copy()  # columns [1, lam, lam^2, ...]
         self.Vinv = np.linalg.inv(self.V)
         B = np.zeros(n)
         B[-1] = 1.0
         self.c = self.Vinv @ B
-        self._cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def __call__(self, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Ad (N,n,n), Gamma0 (N,n), Gamma1 (N,n)) for intervals dt (N,)."""
-        if dt.size and np.all(dt == dt.flat[0]):
-            key = float(dt.flat[0])
-            hit = self._cache.get(key)
-            if hit is None:
-                hit = self._compute(np.array([key]))
-                if len(self._cache) > 256:
-                    self._cache.clear()
-                self._cache[key] = hit
-            Ad, G0, G1 = hit
-            N = dt.size
-            return np.broadcast_to(Ad, (N,) + Ad.shape[1:]), np.broadcast_to(G0, (N, G0.shape[1])), np.broadcast_to(G1, (N, G1.shape[1]))
-        return self._compute(dt)
-
-    def _compute(self, dt: np.ndarray):
-        lt = self.lam[None, :] * dt[:, None]
-        E = np.exp(lt)
-        f0 = (E - 1.0) / self.lam[None, :]
-        f1 = (E - 1.0 - lt) / (self.lam[None, :] ** 2 * dt[:, None])
-        Ad = np.einsum("ij,Nj,jk->Nik", self.V, E, self.Vinv).real
-        G0 = np.einsum("ij,Nj->Ni", self.V, f0 * self.c[None, :]).real
-        G1 = np.einsum("ij,Nj->Ni", self.V, f1 * self.c[None, :]).real
-        return Ad, G0, G1
+        parts = [_k.modal(self.lam, self.V, self.Vinv, self.c, float(h)) for h in np.ravel(dt)]
+        return tuple(np.stack([p[j] for p in parts]) for j in range(3))
 
 
 def thrust_vector_ned(quat_wxyz: np.ndarray, thrust: np.ndarray) -> np.ndarray:
@@ -174,12 +153,7 @@ def project(W: np.ndarray, P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
     """Projection of W (N, w) onto the box [lo, hi] in the metric of P^-1 (Ioannou and Sun's
     projection for least squares), one violated face at a time: a weight pushed past its bound is
     put on it, and the weights correlated with it move as P says, so the others stay consistent."""
-    W = W.copy()
-    for i in range(W.shape[1]):
-        over = np.where(W[:, i] > hi[i], W[:, i] - hi[i], np.where(W[:, i] < lo[i], W[:, i] - lo[i], 0.0))
-        if over.any():
-            W -= P[:, :, i] * (over / P[:, i, i])[:, None]
-    return np.clip(W, lo, hi)
+    return np.stack([_k.project_one(W[i], P[i], lo, hi) for i in range(W.shape[0])])
 
 
 @dataclass
@@ -209,16 +183,23 @@ class FlightObserver:
     """Batched flight observer. ``step(dt, pos, quat, thrust)`` per position sample; see module doc."""
 
     def __init__(self, config: FlightConfig | None = None, batch: int = 1, adapt: bool = True):
-        self.cfg = config or FlightConfig()
+        self.cfg = c = config or FlightConfig()
         self.N = int(batch)
         self.adapt = adapt  # False: the weights stay as set (the oracle uses the true ones)
-        self.disc = ModalDiscretisation(self.cfg.poles)
+        self.disc = ModalDiscretisation(c.poles)
         self.n = self.disc.lam.size
         self.counters = FlightCounters()
-        self.process_noise = self.cfg.process_noise  # scalar, or (N, 1) for a grid over runs
-        self._lo, self._hi = self.cfg.bounds()
-        c = self.cfg
-        self._P0 = np.diag([c.position_noise_m ** 2, c.initial_velocity_std ** 2, c.disturbance_std ** 2 + 1e-12])
+        self.process_noise = np.full(self.N, c.process_noise)  # q per run (a grid over runs is allowed)
+        self._lo, self._hi = c.bounds()
+        prm = np.zeros(_k.N_PRM)
+        prm[_k.GAP], prm[_k.WARMUP] = c.gap_s, c.warmup_s
+        prm[_k.DEADZONE] = c.dead_zone_sigma * c.position_noise_m
+        prm[_k.R_NOISE] = c.position_noise_m ** 2
+        prm[_k.GATE], prm[_k.GATE_MAX] = c.innovation_gate_sigma, c.gate_max_consecutive
+        prm[_k.GRAVITY], prm[_k.FORGET], prm[_k.TRACE_MAX] = c.gravity, c.forgetting, c.max_covariance_trace
+        prm[_k.DIST_VAR], prm[_k.DIST_TAU] = c.disturbance_std ** 2, c.disturbance_tau_s
+        prm[_k.V0_VAR] = c.initial_velocity_std ** 2
+        self._prm = prm
         self.reset(weights=True)
 
     def reset(self, weights: bool = False) -> None:
@@ -239,160 +220,47 @@ class FlightObserver:
         """Set W (N_WEIGHTS,) or (N, N_WEIGHTS), projected onto the bounds."""
         self.W = np.clip(np.broadcast_to(np.asarray(W, dtype=float), (self.N, N_WEIGHTS)), self._lo, self._hi).copy()
 
-    def _start(self, mask: np.ndarray, y: np.ndarray, inputs: np.ndarray) -> None:
-        """(Re)start the runs in ``mask``: filters at rest for the current inputs, velocity unknown."""
-        rest = np.zeros((int(mask.sum()), N_CHANNELS, self.n))
-        rest[:, :, 0] = inputs[mask] / self.disc.l[0]  # rest of chi' = A chi + B c is chi = (c / l0) e1
-        self.chi[mask] = rest
-        self.last_in[mask] = inputs[mask]
-        self.kf_x[mask] = 0.0
-        self.kf_x[mask, :, 0] = y[mask]
-        self.kf_P[mask] = self._P0
-        self.started[mask] = True
-        self.since_start[mask] = 0.0
-        self.gated_run[mask] = 0
-
-    def _inputs(self, dt, pos_ned, quat_wxyz, thrust):
-        """Validate and broadcast one step's inputs; raise ValueError before any state changes."""
-        N = self.N
-        dt = np.broadcast_to(np.asarray(dt, dtype=float), (N,))
-        y = np.broadcast_to(np.asarray(pos_ned, dtype=float), (N, 3))
-        q = np.broadcast_to(np.asarray(quat_wxyz, dtype=float), (N, 4))
-        T = np.broadcast_to(np.asarray(self.cfg.hover_thrust if thrust is None else thrust, dtype=float), (N,))
-        if not (np.isfinite(dt).all() and np.isfinite(y).all() and np.isfinite(q).all() and np.isfinite(T).all()):
-            raise ValueError("flight observer: non-finite input (NaN or inf) rejected; state unchanged")
-        if (dt <= 0.0).any():
-            raise ValueError(f"flight observer: sample interval must be > 0 s, got {float(dt[dt <= 0.0][0])!r}; "
-                             "state unchanged")
-        qn = np.sqrt(np.einsum("Ni,Ni->N", q, q))[:, None]
-        if (qn < 0.5).any() or (qn > 2.0).any():
-            raise ValueError("flight observer: attitude quaternion is far from unit norm; state unchanged")
-        u = thrust_vector_ned(q / qn, T)
-        return dt, y, u, np.concatenate([y, u, np.ones((N, 1))], axis=1)
+    _ERRORS = {
+        1: "non-finite input (NaN or inf) rejected",
+        2: "sample interval must be > 0 s",
+        3: "position beyond 10,000 km of the origin rejected",
+        4: "attitude quaternion is far from unit norm",
+        5: "thrust setpoint outside [-10, 10] rejected",
+    }
 
     def step(self, dt, pos_ned, quat_wxyz, thrust=None) -> FlightEstimate:
         """Advance by dt (s) to a new position sample, with the latest attitude and thrust setpoint.
 
         Shapes: dt scalar or (N,); pos (N,3) or (3,); quat (N,4) or (4,); thrust None (the link has
-        none: the hover thrust is assumed), scalar or (N,). Non-finite inputs, dt <= 0 or a
-        non-unit quaternion raise ValueError before any state changes.
+        none: the hover thrust is assumed), scalar or (N,). Non-finite inputs, dt <= 0, absurd
+        positions or a non-unit quaternion raise ValueError before any state changes.
         """
-        dt, y, u, inputs = self._inputs(dt, pos_ned, quat_wxyz, thrust)
-        cfg, N, n = self.cfg, self.N, self.n
-        restart = ~self.started | (dt > cfg.gap_s)
-        if restart.any():
-            self.counters.restarts += int((restart & self.started).sum())
-            self._start(restart, y, inputs)
-        run = ~restart
-
-        # 1. The physics-informed model p' = v, v' = gain u + drag v + bias + d, corrected by y;
-        #    a position the innovation gate rejects is replaced by the prediction downstream.
-        prev = self.last_in
-        innov, gated, p_pred = self._correct(dt, y, 0.5 * (prev[:, 3:6] + u), restart)
-        if gated.any():
-            y = np.where(gated, p_pred, y)
-            inputs = inputs.copy()
-            inputs[:, 0:3] = y
-
-        # 2. The filter bank (9) on every channel, first-order hold between samples.
-        Ad, G0, G1 = self.disc(dt)
-        chi = (np.einsum("Nij,Ncj->Nci", Ad, self.chi) + prev[:, :, None] * G0[:, None, :]
-               + (inputs - prev)[:, :, None] * G1[:, None, :])
-        chi[restart] = self.chi[restart]
-        self.chi = chi
-        self.since_start[run] += dt[run]
-
-        # 3. The regression s^n/P y = W . Phi (declared gravity moved to the left side), and the
-        #    update law; no adaptation on a step with a rejected position.
-        chi_y, chi_u, chi_1 = chi[:, 0:3, :], chi[:, 3:6, :], chi[:, 6, n - 2]
-        zeta = y - np.einsum("Naj,j->Na", chi_y, self.disc.l)
-        zeta[:, 2] -= cfg.gravity * chi_1
-        Phi = regression_matrix(chi_u[:, :, n - 2], chi_y[:, :, n - 1], chi_1)
-        resid = zeta - np.einsum("Naw,Nw->Na", Phi, self.W)
-        delta = cfg.dead_zone_sigma * cfg.position_noise_m
-        active = (np.abs(resid) > delta).any(axis=1) & run & (self.since_start >= cfg.warmup_s) & ~gated.any(axis=1)
-        if self.adapt and active.any():
-            self._adapt(active, Phi, resid, delta)
-
-        self.last_in = inputs
-        self.counters.steps += 1
-        return FlightEstimate(vel_ned=self.kf_x[..., 1].copy(), pos_ned=self.kf_x[..., 0].copy(),
-                              weights=self.W.copy(), residual=resid, innovation=innov, rejected=gated,
-                              adapting=active & self.adapt)
-
-    def _adapt(self, active: np.ndarray, Phi: np.ndarray, resid: np.ndarray, delta: float) -> None:
-        """Normalised least squares with forgetting (Lyapunov V = W~' P^-1 W~), dead zone,
-        covariance bound and projection onto the box of physical bounds."""
-        f = self.cfg.forgetting
-        Pa, Phia, ea = self.P[active], Phi[active], resid[active]
-        e_dz = np.sign(ea) * np.maximum(np.abs(ea) - delta, 0.0)
-        PPhiT = np.einsum("Nij,Naj->Nia", Pa, Phia)  # P Phi^T (N, w, 3)
-        S = f * np.eye(3) + np.einsum("Nai,Nib->Nab", Phia, PPhiT)  # normalisation
-        K = np.linalg.solve(S, np.swapaxes(PPhiT, 1, 2))  # (N, 3, w) = S^-1 Phi P
-        K = np.swapaxes(K, 1, 2)  # P Phi^T S^-1 (N, w, 3)
-        Wn = project(self.W[active] + np.einsum("Nia,Na->Ni", K, e_dz), Pa, self._lo, self._hi)
-        Pn = (Pa - np.einsum("Nia,Naj->Nij", K, np.swapaxes(PPhiT, 1, 2))) / f
-        Pn = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
-        tr = np.trace(Pn, axis1=1, axis2=2)
-        Pn *= np.minimum(1.0, self.cfg.max_covariance_trace / np.maximum(tr, 1e-300))[:, None, None]
-        self.W[active] = Wn
-        self.P[active] = Pn
-
-    def _correct(self, dt, y, u_mean, restart):
-        """Kalman predict with the learned model, then update with y (gated); returns the
-        innovation, the gate's verdict and the predicted position.
-
-        State per axis [p, v, d]: p' = v, v' = gain u + drag v + bias + d, where d is the
-        acceleration the model cannot know (gusts), a first-order Gauss-Markov process. The
-        transition is exact in the drag for p and v; d enters as a held acceleration.
-        """
-        cfg = self.cfg
-        gain, a, bias = model_coefficients(self.W, cfg.gravity)
-        dtt = dt[:, None]
-        ad = a * dtt
-        small = np.abs(ad) < 1e-6
-        ea = np.exp(ad)
-        a_safe = np.where(small, 1.0, a)
-        f1 = np.where(small, dtt * (1 + ad / 2), (ea - 1.0) / a_safe)
-        f2 = np.where(small, dtt ** 2 / 2 * (1 + ad / 3), (ea - 1.0 - ad) / a_safe ** 2)
-        ed = np.exp(-dtt / cfg.disturbance_tau_s)
-        Nn = self.N
-        F = np.zeros((Nn, 3, 3, 3))
-        F[..., 0, 0] = 1.0
-        F[..., 0, 1], F[..., 0, 2] = f1, f2
-        F[..., 1, 1], F[..., 1, 2] = ea, f1
-        F[..., 2, 2] = ed
-        c = gain * u_mean + bias
-        x, P = self.kf_x, self.kf_P
-        x_pred = np.einsum("Naij,Naj->Nai", F, x)
-        x_pred[..., 0] += f2 * c
-        x_pred[..., 1] += f1 * c
-        q = self.process_noise
-        Qd = np.zeros_like(P)
-        Qd[..., 0, 0] = q * dtt ** 3 / 3
-        Qd[..., 0, 1] = Qd[..., 1, 0] = q * dtt ** 2 / 2
-        Qd[..., 1, 1] = q * dtt
-        Qd[..., 2, 2] = cfg.disturbance_std ** 2 * (1.0 - ed ** 2)
-        P_pred = np.einsum("Naij,Najk,Nalk->Nail", F, P, F) + Qd
-        R = cfg.position_noise_m ** 2
-        S = P_pred[..., 0, 0] + R
-        innov = y - x_pred[..., 0]
-        gated = np.abs(innov) > cfg.innovation_gate_sigma * np.sqrt(S)
-        self.gated_run = np.where(gated, self.gated_run + 1, 0)
-        lost = self.gated_run > cfg.gate_max_consecutive  # the model lost the track: believe y
-        gated &= ~lost
-        K = np.where(gated[..., None], 0.0, P_pred[..., :, 0] / S[..., None])  # (N, 3, 3)
-        new_x = x_pred + K * innov[..., None]
-        new_P = P_pred - K[..., :, None] * P_pred[..., None, 0, :]
-        new_P = 0.5 * (new_P + np.swapaxes(new_P, -1, -2))
-        if lost.any():
-            new_x[..., 0] = np.where(lost, y, new_x[..., 0])
-            new_P[lost] = self._P0
-            self.gated_run[lost] = 0
-            self.counters.track_resets += int(lost.sum())
-        keep = restart[:, None]
-        self.kf_x = np.where(keep[..., None], self.kf_x, new_x)
-        self.kf_P = np.where(keep[..., None, None], self.kf_P, new_P)
-        gated &= ~keep
-        self.counters.gated += int(gated.sum())
-        return np.where(keep, 0.0, innov), gated, x_pred[..., 0]
+        N = self.N
+        buf = np.empty((N, 9))
+        try:
+            buf[:, 0] = dt
+            buf[:, 1:4] = pos_ned
+            buf[:, 4:8] = quat_wxyz
+            buf[:, 8] = self.cfg.hover_thrust if thrust is None else thrust
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"flight observer: inputs of the wrong shape or type ({exc}); state unchanged") from None
+        code = _k.validate(buf)
+        if code:
+            raise ValueError(f"flight observer: {self._ERRORS[code]}; state unchanged")
+        if self.process_noise.shape != (N,) or not self.process_noise.flags.c_contiguous:
+            self.process_noise = np.ascontiguousarray(np.broadcast_to(np.asarray(self.process_noise, dtype=float).ravel(), (N,)))
+        out = np.empty((N, 12))
+        flags = np.empty((N, 4), dtype=np.bool_)
+        counts = np.zeros(3, dtype=np.int64)
+        d = self.disc
+        _k.step_kernel(buf, self.adapt, self._prm, d.lam, d.V, d.Vinv, d.c, d.l, self._lo, self._hi,
+                       self.process_noise, self.chi, self.last_in, self.kf_x, self.kf_P, self.started,
+                       self.since_start, self.gated_run, self.W, self.P, out, flags, counts)
+        c = self.counters
+        c.steps += 1
+        if counts.any():
+            c.restarts += int(counts[0])
+            c.gated += int(counts[1])
+            c.track_resets += int(counts[2])
+        return FlightEstimate(vel_ned=out[:, 0:3], pos_ned=out[:, 3:6], weights=self.W.copy(), residual=out[:, 6:9],
+                              innovation=out[:, 9:12], rejected=flags[:, 0:3], adapting=flags[:, 3])

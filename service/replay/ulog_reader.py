@@ -78,13 +78,12 @@ class UlogSource:
                 ulog = ULog(str(self.path), TOPICS, disable_str_exceptions=True)
         except (ULogException, ValueError, IndexError, OSError) as exc:
             raise LogError(f"unreadable ULog: {exc}") from None
-        cut = ulog_truncation(self.path)
-        if cut:
-            self.stats.damaged("damage: truncated ULog", cut, skipped=False)
         warnings = [ln for ln in out.getvalue().splitlines() if ln.strip()]
         if ulog.file_corruption or warnings:
             what = warnings[0].removeprefix("Warning: ") if warnings else "pyulog reports file corruption"
             self.stats.damaged("damage: ULog corruption", f"damaged ULog: {what}", skipped=False)
+        elif cut := ulog_truncation(self.path):  # past corruption the header walk is not to be trusted
+            self.stats.damaged("damage: truncated ULog", cut, skipped=False)
         return ulog
 
     def __iter__(self) -> Iterator[Sample]:

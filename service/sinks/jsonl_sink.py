@@ -58,7 +58,7 @@ class JsonlSink:
         if est.paper_vel_ned is not None:
             d["paper_vel_ned"] = _vec(est.paper_vel_ned)
         if est.paper_weights is not None:
-            d["paper_w_norm"] = _f(np.linalg.norm(est.paper_weights))
+            d["paper_w_norm"] = _f(np.hypot.reduce(est.paper_weights))
             if self.paper_weights:
                 d["paper_weights"] = _vec(est.paper_weights)
         self._write(d)

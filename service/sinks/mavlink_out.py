@@ -75,7 +75,7 @@ class MavlinkOutSink:
         self.errors: Counter[str] = Counter()
         self.published = 0
         self.skipped = 0
-        self._last = -math.inf
+        self._next = -math.inf  # wall time the next send is due
         self._last_hb = -math.inf
         self._sock = socket.socket(socket.AF_INET6 if ":" in self.addr[0] else socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
@@ -89,7 +89,7 @@ class MavlinkOutSink:
         return self._writer.sent
 
     def estimate(self, est: Estimate, wall_s: float) -> None:
-        """Send this estimate unless one went out less than 1/rate_hz ago (wall clock)."""
+        """Send this estimate if one is due (every 1/rate_hz of wall clock), else count it skipped."""
         if self._sock is None:
             return
         if self.heartbeat and wall_s - self._last_hb >= 1.0:
@@ -97,10 +97,11 @@ class MavlinkOutSink:
             self._send(lambda: self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                                                        mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
                                                        mavlink2.MAV_STATE_ACTIVE))
-        if wall_s - self._last < self.min_dt:
+        if wall_s < self._next - 1e-6:
             self.skipped += 1
             return
-        self._last = wall_s
+        # A schedule, not "min_dt since the last": jittery input still averages rate_hz.
+        self._next = self._next + self.min_dt if wall_s - self._next < self.min_dt else wall_s + self.min_dt
         t_us, t_ms = max(0, int(round(est.t_s * 1e6))), max(0, int(round(est.t_s * 1e3))) & 0xFFFFFFFF
         v = [float(x) for x in est.vel_ned]
         self._send(lambda: self.mav.debug_vect_send(VECT_NAME, t_us, *v))

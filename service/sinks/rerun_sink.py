@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import socket
 import subprocess
 import time
 from collections import Counter
@@ -76,6 +77,22 @@ def _rerun_binary() -> str | None:
     return shutil.which("rerun")
 
 
+def _check_bindable(host: str, port: int) -> None:
+    """Raise OSError if a TCP server could not bind host:port now."""
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((host, port))
+
+
+def _free_port(host: str) -> int:
+    """A TCP port free on host now."""
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
 def path_segments(n: int, every: int) -> list[tuple[int, int]]:
     """(start, end) index pairs, inclusive, of the path segments of n positions: [0, every],
     [every, 2 every], ... and the remainder; what per-step logging plus close() produce."""
@@ -123,7 +140,7 @@ class RerunSink:
             self._fail("set_sinks", exc)
             self.rec = None
             return
-        if self.kind == "serve":
+        if self.kind == "serve" and self.url is not None:
             self._serve_web(web_port)
         self._static(blueprint)
 
@@ -138,12 +155,14 @@ class RerunSink:
                 sinks.append(rr.GrpcSink(self.url))
             elif self.kind == "spawn":
                 self.url = f"rerun+http://127.0.0.1:{viewer_port}/proxy"
-                rr.spawn(port=viewer_port, connect=False, hide_welcome_screen=True)
+                rr.spawn(port=viewer_port, connect=False, hide_welcome_screen=True, recording=self.rec,
+                         executable_path=_rerun_binary())
                 sinks.append(rr.GrpcSink(self.url))
             elif self.kind == "serve":
                 host, _, port = (arg or "127.0.0.1").partition(":")
-                server = rr.GrpcServerSink(bind_ip=host or "127.0.0.1", port=int(port or DEFAULT_GRPC_PORT))
-                self._host = host or "127.0.0.1"
+                self._host, grpc_port = host or "127.0.0.1", int(port or DEFAULT_GRPC_PORT)
+                _check_bindable(self._host, grpc_port)  # the SDK only logs a busy port; fail clearly here
+                server = rr.GrpcServerSink(bind_ip=self._host, port=grpc_port)
                 self.url = server.uri
                 sinks.append(server)
             elif self.kind == "save":
@@ -168,6 +187,7 @@ class RerunSink:
         if exe is None:
             self._fail("web viewer", RuntimeError("no rerun binary found; gRPC still served at " + str(self.url)))
             return
+        web_port = web_port or _free_port(self._host)  # 0: any free port, known to us for web_url
         view_host = "127.0.0.1" if self._host in ("0.0.0.0", "::") else self._host
         grpc = self.url.replace("://0.0.0.0:", "://127.0.0.1:") if self.url else DEFAULT_CONNECT_URL
         try:
@@ -233,7 +253,7 @@ class RerunSink:
             rec.log(bp.W_NORM, rr.Scalars(est.w_norm))
             if self.paper and est.paper_weights is not None:
                 rec.log(bp.PAPER_WEIGHTS, rr.Scalars(est.paper_weights))
-                rec.log(bp.PAPER_W_NORM, rr.Scalars(float(np.linalg.norm(est.paper_weights))))
+                rec.log(bp.PAPER_W_NORM, rr.Scalars(float(np.hypot.reduce(est.paper_weights))))  # hypot: no overflow
             if est.restarted:
                 rec.log(bp.EVENTS, rr.TextLog("observer (re)started", level="INFO"))
             self._path.append((est.t_s, est.meas_pos_ned, est.pos_ned))
@@ -310,7 +330,7 @@ class RerunSink:
         send(bp.W_NORM, cols.w_norm[:, None])
         if self.paper and cols.paper_weights is not None:
             send(bp.PAPER_WEIGHTS, cols.paper_weights)
-            send(bp.PAPER_W_NORM, np.linalg.norm(cols.paper_weights, axis=1)[:, None])
+            send(bp.PAPER_W_NORM, np.hypot.reduce(cols.paper_weights, axis=1)[:, None])
         if len(truth_t):
             tidx = [rr.TimeColumn(bp.TIMELINE, duration=truth_t)]
             for i, a in enumerate(bp.AXES):

@@ -95,3 +95,9 @@ def test_truncated_ulog_keeps_what_came_before(tmp_path):
     rep = replay_file(cut)
     assert rep.error is not None and rep.samples_used > 100
     assert rep.duration_s < replay_file(CORRUPTED).duration_s
+    clean = XY_INVALID.read_bytes()
+    cut2 = tmp_path / "cut2.ulg"
+    cut2.write_bytes(clean[: len(clean) // 2 + 7])
+    rep2 = replay_file(cut2)
+    assert rep2.error.startswith("truncated ULog message at byte"), rep2.error
+    assert 400 < rep2.samples_skipped < 926  # the first half's rows were all read

@@ -235,3 +235,18 @@ def test_estimate_cost_is_bounded(tmp_path):
     sink.close()
     print(f"RerunSink.estimate: {per_call * 1e6:.0f} us/call")
     assert per_call < 3e-3
+
+
+@pytest.mark.network
+def test_serve_on_a_busy_port_is_counted_and_logging_goes_on(tmp_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        rrd = tmp_path / "kept.rrd"
+        sink = RerunSink(f"serve:127.0.0.1:{port}", save_path=str(rrd))
+        for k, e in enumerate(synthetic(20)):
+            sink.estimate(e, float(k))
+        sink.close()
+    assert sink.errors["serve setup"] == 1 and sink.web_url is None
+    assert len(read_entity(rrd, bp.WEIGHTS)[0]) == 20  # the file sink still got everything

@@ -1,0 +1,48 @@
+"""The screenshot's data path: the plant over loopback UDP -> decoder -> estimator -> sinks."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from service.sinks import blueprint as bp
+from service.sinks.csv_sink import CsvSink
+from service.sinks.rerun_sink import RerunSink
+from service.sinks.screenshot import feed_from_plant
+
+from test_rerun_sink import as_array, read_entity
+
+
+class Both:
+    """Fan one stream out to two sinks."""
+
+    def __init__(self, *sinks):
+        self.sinks = sinks
+
+    def __getattr__(self, name):
+        return lambda *a, **k: [getattr(s, name)(*a, **k) for s in self.sinks]
+
+
+@pytest.mark.network
+def test_plant_run_reaches_rerun_and_csv(tmp_path):
+    rrd, csv_path = tmp_path / "plant.rrd", tmp_path / "plant.csv"
+    rerun, table = RerunSink(f"save:{rrd}", paper=True), CsvSink(csv_path)
+    est = feed_from_plant(Both(rerun, table), duration_s=6.0, speed=6.0, paper=True, idle_s=5.0)
+    rerun.close()
+    table.close()
+    n = est.counts["estimates"]
+    assert n > 60 and est.counts["truth"] > 60
+    t, v = read_entity(rrd, bp.VELOCITY["north"])
+    assert len(t) == n and as_array(v).shape == (n, 3)
+    t_truth, _ = read_entity(rrd, bp.TRUTH["north"])
+    assert len(t_truth) == est.counts["truth"]
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == n
+    with_truth = [r for r in rows[n // 2:] if r["true_vn_mps"] != ""]
+    assert len(with_truth) > 0.8 * (n - n // 2)
+    est_v = np.array([[float(r[c]) for c in ("vn_mps", "ve_mps")] for r in with_truth])
+    true_v = np.array([[float(r[c]) for c in ("true_vn_mps", "true_ve_mps")] for r in with_truth])
+    assert np.sqrt(np.mean((est_v - true_v) ** 2)) < 0.5  # the observer follows the plant's truth

@@ -57,6 +57,7 @@ class EstimateColumns:
     meas_pos_ned: np.ndarray  # (K, 3)
     weights: np.ndarray  # (K, 6)
     residual: np.ndarray  # (K, 3)
+    innovation: np.ndarray  # (K, 3)
     ref_vel_ned: np.ndarray  # (K, 3), NaN where the message had none
     paper_vel_ned: np.ndarray | None  # (K, 3) or None when the paper observer did not run
     paper_weights: np.ndarray | None  # (K, 108)
@@ -73,7 +74,7 @@ class EstimateColumns:
             t_s=np.array([e.t_s for e in estimates], dtype=float),
             vel_ned=stack(lambda e: e.vel_ned, 3), pos_ned=stack(lambda e: e.pos_ned, 3),
             meas_pos_ned=stack(lambda e: e.meas_pos_ned, 3), weights=stack(lambda e: e.weights, 6),
-            residual=stack(lambda e: e.residual, 3),
+            residual=stack(lambda e: e.residual, 3), innovation=stack(lambda e: e.innovation, 3),
             ref_vel_ned=stack(lambda e: nan3 if e.ref_vel_ned is None else e.ref_vel_ned, 3),
             paper_vel_ned=stack(lambda e: e.paper_vel_ned, 3) if has_paper else None,
             paper_weights=stack(lambda e: e.paper_weights, 108) if has_paper else None,

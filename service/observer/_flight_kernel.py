@@ -12,8 +12,8 @@ import numpy as np
 from numba import njit
 
 # Indices into the float parameter vector ``prm`` (built by FlightObserver from FlightConfig).
-GAP, WARMUP, DEADZONE, R_NOISE, GATE, GATE_MAX, GRAVITY, FORGET, TRACE_MAX, DIST_VAR, DIST_TAU, V0_VAR = range(12)
-N_PRM = 12
+GAP, WARMUP, DEADZONE, R_NOISE, GATE, GATE_MAX, GRAVITY, FORGET, TRACE_MAX, DIST_VAR, DIST_TAU, V0_VAR, MIN_THRUST = range(13)
+N_PRM = 13
 
 
 @njit(cache=True)
@@ -135,6 +135,9 @@ def step_kernel(buf, adapt, prm, lam, V, Vinv, cvec, lcoef, lo, hi, q_proc,
                 counts[0] += 1
             _start(i, y, inputs, chi, last_in, kf_x, kf_P, started, since_start, gated_run, lcoef[0], prm)
         any_gated = False
+        # On the ground (thrust below the flight minimum) the ground carries the weight: the model's
+        # acceleration is not known, so it predicts none and the weights do not adapt.
+        landed = T < prm[MIN_THRUST]
         # 1. Kalman predict with the learned model p' = v, v' = k u + d v + b + dist; gate; update.
         for a in range(3):
             flags[i, a] = False
@@ -154,7 +157,7 @@ def step_kernel(buf, adapt, prm, lam, V, Vinv, cvec, lcoef, lo, hi, q_proc,
                 else:
                     f1 = (ea - 1.0) / drag
                     f2 = (ea - 1.0 - ad) / (drag * drag)
-                cacc = W[i, 0] * 0.5 * (last_in[i, 3 + a] + inputs[3 + a]) + bias
+                cacc = 0.0 if landed else W[i, 0] * 0.5 * (last_in[i, 3 + a] + inputs[3 + a]) + bias
                 x0, x1, x2 = kf_x[i, a, 0], kf_x[i, a, 1], kf_x[i, a, 2]
                 xp0 = x0 + f1 * x1 + f2 * x2 + f2 * cacc
                 xp1 = ea * x1 + f1 * x2 + f1 * cacc
@@ -191,8 +194,10 @@ def step_kernel(buf, adapt, prm, lam, V, Vinv, cvec, lcoef, lo, hi, q_proc,
                 kf_x[i, a, 2] = xp2 + k2 * innov
                 n00, n01, n02 = a00 - k0 * a00, a01 - k0 * a01, a02 - k0 * a02
                 n11, n12, n22 = a11 - k1 * a01, a12 - k1 * a02, a22 - k2 * a02
-                if lost:
+                if lost:  # the model lost the track (a jump, an origin reset): start this axis afresh
                     kf_x[i, a, 0] = y[a]
+                    kf_x[i, a, 1] = 0.0
+                    kf_x[i, a, 2] = 0.0
                     n00, n01, n02, n11, n12, n22 = R, 0.0, 0.0, prm[V0_VAR], 0.0, prm[DIST_VAR] + 1e-12
                     gated_run[i, a] = 0
                     counts[2] += 1
@@ -235,7 +240,7 @@ def step_kernel(buf, adapt, prm, lam, V, Vinv, cvec, lcoef, lo, hi, q_proc,
             out[i, 6 + a] = resid[a]
             if abs(resid[a]) > delta:
                 big = True
-        active = adapt and big and (not restart) and since_start[i] >= prm[WARMUP] and not any_gated
+        active = adapt and big and (not restart) and (not landed) and since_start[i] >= prm[WARMUP] and not any_gated
         flags[i, 3] = active
         if active:
             f = prm[FORGET]

@@ -50,6 +50,7 @@ class FlightConfig:
     gap_s: float = 1.0  # a longer interval restarts filters and velocity (weights are kept)
     warmup_s: float = 3.0  # adaptation waits this long after a (re)start for filter transients
     hover_thrust: float = 0.5  # prior: normalised thrust that holds hover (PX4's MPC_THR_HOVER)
+    min_flight_thrust: float = 0.1  # below this thrust setpoint the vehicle is taken to be on the ground
     gravity: float = 9.81  # declared physics: the vertical axis's bias
     gain_bounds: tuple[float, float] = (1.0, 100.0)  # projection bounds of each weight kind
     drag_bounds: tuple[float, float] = (-5.0, 0.0)
@@ -72,7 +73,7 @@ class FlightConfig:
                      "gap_s", "innovation_gate_sigma", "initial_velocity_std", "gravity", "disturbance_tau_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
-        for name in ("dead_zone_sigma", "warmup_s", "disturbance_std"):
+        for name in ("dead_zone_sigma", "warmup_s", "disturbance_std", "min_flight_thrust"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not self.gate_max_consecutive >= 1:
@@ -199,6 +200,7 @@ class FlightObserver:
         prm[_k.GRAVITY], prm[_k.FORGET], prm[_k.TRACE_MAX] = c.gravity, c.forgetting, c.max_covariance_trace
         prm[_k.DIST_VAR], prm[_k.DIST_TAU] = c.disturbance_std ** 2, c.disturbance_tau_s
         prm[_k.V0_VAR] = c.initial_velocity_std ** 2
+        prm[_k.MIN_THRUST] = c.min_flight_thrust
         self._prm = prm
         self.reset(weights=True)
 

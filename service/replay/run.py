@@ -6,6 +6,8 @@ figure computable from what was read before the damage is still filled in.
 
 from __future__ import annotations
 
+import dataclasses
+
 import sys
 import time
 from collections import Counter
@@ -87,9 +89,7 @@ def concat_columns(chunks: list[EstimateColumns]) -> EstimateColumns:
         return EstimateColumns.from_estimates([])
     cat = lambda name: (None if getattr(chunks[0], name) is None  # noqa: E731
                         else np.concatenate([getattr(c, name) for c in chunks]))
-    names = ("t_s", "vel_ned", "pos_ned", "meas_pos_ned", "weights", "residual", "ref_vel_ned", "paper_vel_ned",
-             "paper_weights", "restarted")
-    return EstimateColumns(**{n: cat(n) for n in names})
+    return EstimateColumns(**{f.name: cat(f.name) for f in dataclasses.fields(EstimateColumns)})
 
 
 class Pacer:
@@ -379,7 +379,7 @@ def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: Repla
     if rrd:
         from ..sinks.rerun_sink import RerunSink
 
-        sink = RerunSink(f"save:{rrd}", app_id="pi-observer-replay")
+        sink = RerunSink(f"save:{rrd}", app_id="pi-observer-replay", paper=cols.paper_vel_ned is not None)
         try:
             sink.columns(cols, tt, tv)
         finally:

@@ -28,7 +28,7 @@ from ..observer.flight import FlightConfig, FlightObserver
 from ..studies.paper_studies import settle_time
 
 WINDOW_S = 20.0  # convergence window excluded from the scores
-Q_GRID = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # m^2/s^3, for the tuned baselines
+Q_GRID = (0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # m^2/s^3, for the tuned baselines
 ESTIMATORS = ("flight", "paper", "fd", "kf_cv", "kf_oracle", "savgol")
 STEADY = ("hover_gusts", "quiet_hover", "figure8")  # scenarios whose model does not change
 

@@ -104,6 +104,7 @@ class Summary:
     longest_outage_s: float = 0.0
     latency: dict[str, float | None] = field(default_factory=dict)
     latency_estimate: dict[str, float | None] = field(default_factory=dict)
+    failed: str | None = None  # the estimation loop's fatal error, if any (exit status 1)
 
     def lines(self) -> list[str]:
         """Human-readable summary lines."""
@@ -112,7 +113,8 @@ class Summary:
         lat_s = "n/a" if lat.get("p50_ms") is None else \
             f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, max {lat['max_ms']:.3f} ms"
         return [
-            f"ran {self.wall_s:.1f} s: {self.estimates} estimates from {sum(self.samples.values())} samples ({fmt(self.samples)})",
+            f"ran {self.wall_s:.1f} s: {self.estimates} estimates from {sum(self.samples.values())} samples "
+            f"({fmt(self.samples)})",
             f"estimator: {fmt(self.estimator)}",
             f"link: {fmt(self.source)}; losses {self.link_losses}, longest outage {self.longest_outage_s:.1f} s",
             f"ignored: {fmt(self.ignored)}",
@@ -146,6 +148,7 @@ class Daemon:
         self._stop = asyncio.Event()
         self._t0 = time.monotonic()
         self.running = False
+        self.failed: BaseException | None = None
 
     def stop(self) -> None:
         """Ask the run to finish (signal-safe within the loop)."""
@@ -180,8 +183,9 @@ class Daemon:
         stopper = asyncio.create_task(self._stop.wait())
         try:
             await asyncio.wait([consumer, stopper], timeout=duration_s, return_when=asyncio.FIRST_COMPLETED)
-            if consumer.done() and consumer.exception() is not None:
-                log.error("estimation loop failed", exc_info=consumer.exception())
+            if consumer.done() and not consumer.cancelled() and consumer.exception() is not None:
+                self.failed = consumer.exception()
+                log.error("estimation loop failed", exc_info=self.failed)
         finally:
             self.notify.send("STOPPING=1")
             for t in (consumer, watch, stopper):
@@ -321,6 +325,7 @@ class Daemon:
             queue_max=self.source.queue_max, queue_size=self.source.queue.maxsize, sink_errors=dict(self.sink_errors),
             link_losses=self.link_losses, longest_outage_s=self.longest_outage_s,
             latency=self.latency.figures_ms(), latency_estimate=self.latency_estimate.figures_ms(),
+            failed=None if self.failed is None else repr(self.failed),
         )
 
 

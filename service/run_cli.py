@@ -60,21 +60,24 @@ def add_run_command(sub) -> None:
     p.add_argument("--source", choices=SOURCES, help="how the link is read [source.kind]")
     p.add_argument("--local-port", type=int, metavar="PORT", help="udpout: fixed local port [source.local_port]")
     p.add_argument("--target-system", type=int, metavar="N", help="vehicle system id, 0 = first autopilot [source.target_system]")
-    p.add_argument("--position-source", metavar="MSG", help="auto, LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT [source.position_source]")
+    p.add_argument("--position-source", metavar="MSG",
+                   help="auto, LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT [source.position_source]")
     p.add_argument("--mavsdk-position-time", choices=("matched", "receiver"), help="[source.mavsdk_position_time]")
     p.add_argument("--rate", type=_rate, action="append", default=[], metavar="MSG=HZ",
                    help="requested stream rate, repeatable; 0 = leave alone [source.rates]")
     p.add_argument("--paper", action=argparse.BooleanOptionalAction, default=None,
                    help="also run the paper's literal observer [estimator.paper]")
     p.add_argument("--queue-size", type=int, metavar="N", help="bound of the sample queue [loop.queue_size]")
-    p.add_argument("--link-timeout", type=positive_float, metavar="S", help="silence that counts as a lost link [loop.link_timeout_s]")
+    p.add_argument("--link-timeout", type=positive_float, metavar="S",
+                   help="silence that counts as a lost link [loop.link_timeout_s]")
     p.add_argument("--rerun", type=_rerun_mode, metavar="MODE",
                    help="off | spawn | save:FILE | serve[:ADDR] | connect[:URL] [sinks.rerun]")
     p.add_argument("--rerun-save", metavar="FILE", help="also write the recording to an .rrd [sinks.rerun_save]")
     p.add_argument("--csv", metavar="FILE", help="estimates as CSV [sinks.csv]")
     p.add_argument("--jsonl", metavar="FILE", help="estimates as JSON lines [sinks.jsonl]")
     p.add_argument("--mavlink-out", metavar="URL", help="send estimates over MAVLink, udpout:HOST:PORT [sinks.mavlink_out]")
-    p.add_argument("--duration", type=positive_float, metavar="S", help="stop by itself after S seconds (default: run until stopped)")
+    p.add_argument("--duration", type=positive_float, metavar="S",
+                   help="stop by itself after S seconds (default: run until stopped)")
     p.add_argument("--log-format", choices=LOG_FORMATS, help="stderr log format [log.format]")
     p.add_argument("--log-level", choices=LOG_LEVELS, help="[log.level]")
     p.set_defaults(func=_cmd_run)
@@ -202,4 +205,4 @@ def _cmd_run(args) -> int:
     if cfg.log.format == "text":
         for line in summary.lines():
             print(line, file=sys.stderr)
-    return 0
+    return 1 if summary.failed else 0

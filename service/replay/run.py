@@ -160,14 +160,8 @@ class _Run:
     """State of one file's replay: estimator, baseline, truth and estimate columns."""
 
     def __init__(self, flight, options: ReplayOptions):
-        from ..observer.baselines import ConstantVelocityKF
-
         self.est = Estimator(flight)
         self.flight = flight
-        self.kf_factory = lambda: ConstantVelocityKF(KF_CV_Q, flight.position_noise_m)  # noqa: E731
-        self.kf = None
-        self.kf_last_t = 0.0
-        self.kf_vel: list[np.ndarray] = []
         self.pending: list[Estimate] = []
         self.chunks: list[EstimateColumns] = []
         self.truth_t: list[float] = []
@@ -177,42 +171,73 @@ class _Run:
         self.pacer = Pacer(options.speed) if options.speed else None
 
     def feed(self, samples: Iterable, progress: Callable[[], None]) -> None:
-        """Push every sample; run the baseline on the positions the observer used."""
+        """Push every sample (the baseline runs afterwards, on the positions the observer used:
+        ``kf_velocities``)."""
         push, pacer, clock = self.est.push, self.pacer, time.perf_counter
+        pending, truth_t, truth_v = self.pending, self.truth_t, self.truth_v
         n = 0
-        for s in samples:
-            if pacer is not None:
-                pacer.wait(s.t_s)
-            if type(s) is GroundTruth:
-                self.truth_t.append(s.t_s)
-                self.truth_v.append(s.vel_ned)
-            elif type(s) is PositionSample:
-                self.positions += 1
-            c0 = clock()
-            e = push(s)
-            self.t_est += clock() - c0
-            if e is not None:
-                self._baseline(e)
-                self.pending.append(e)
-                if len(self.pending) >= _CHUNK:
-                    self.flush()
-            n += 1
-            if n & 1023 == 0:
-                progress()
+        t_est = 0.0
+        try:
+            for s in samples:
+                if pacer is not None:
+                    pacer.wait(s.t_s)
+                ts = type(s)
+                if ts is PositionSample:
+                    self.positions += 1
+                    c0 = clock()
+                    e = push(s)
+                    t_est += clock() - c0
+                    n += 1
+                    if n & 255 == 0:
+                        progress()
+                else:
+                    if ts is GroundTruth:
+                        truth_t.append(s.t_s)
+                        truth_v.append(s.vel_ned)
+                    e = push(s)  # attitude, thrust, truth: held by the Estimator
+                if e is not None:
+                    pending.append(e)
+                    if len(pending) >= _CHUNK:
+                        self.flush()
+                        pending = self.pending
+        finally:
+            self.t_est += t_est
 
-    def _baseline(self, e: Estimate) -> None:
-        if e.restarted or self.kf is None:
-            self.kf = self.kf_factory()
-            v = self.kf.step(1.0, e.meas_pos_ned).vel_ned[0]
-        else:
-            v = self.kf.step(e.t_s - self.kf_last_t, e.meas_pos_ned).vel_ned[0]
-        self.kf_last_t = e.t_s
-        self.kf_vel.append(v)
+    def kf_velocities(self, cols: EstimateColumns) -> np.ndarray:
+        """The constant-velocity baseline over the estimates' positions, restarted where the
+        observer restarted (as ConstantVelocityKF stepped per estimate), (K, 3)."""
+        from ..observer.cv_kf_offline import cv_kf_velocities
+
+        return cv_kf_velocities(cols.t_s, cols.meas_pos_ned, cols.restarted, KF_CV_Q, self.flight.position_noise_m)
 
     def flush(self) -> None:
         if self.pending:
-            self.chunks.append(EstimateColumns.from_estimates(self.pending))
+            self.chunks.append(_columns(self.pending))
             self.pending = []
+
+
+_NAN3 = np.full(3, np.nan)
+
+
+def _columns(estimates: list[Estimate]) -> EstimateColumns:
+    """EstimateColumns.from_estimates (the same values), faster for the usual estimates without
+    the paper observer."""
+    if not estimates or any(e.paper_vel_ned is not None for e in estimates):
+        return EstimateColumns.from_estimates(estimates)
+    K = len(estimates)
+
+    def cat(arrays, w):
+        return np.concatenate(arrays).astype(float, copy=False).reshape(K, w)
+
+    return EstimateColumns(
+        t_s=np.array([e.t_s for e in estimates], dtype=float),
+        vel_ned=cat([e.vel_ned for e in estimates], 3), pos_ned=cat([e.pos_ned for e in estimates], 3),
+        meas_pos_ned=cat([e.meas_pos_ned for e in estimates], 3), weights=cat([e.weights for e in estimates], 6),
+        residual=cat([e.residual for e in estimates], 3), innovation=cat([e.innovation for e in estimates], 3),
+        ref_vel_ned=cat([_NAN3 if e.ref_vel_ned is None else e.ref_vel_ned for e in estimates], 3),
+        paper_vel_ned=None, paper_weights=None,
+        restarted=np.array([e.restarted for e in estimates], dtype=bool),
+    )
 
 
 def _outputs_for(path: str | None, stem: str | None) -> str | None:
@@ -279,7 +304,7 @@ def _replay(path: Path, options: ReplayOptions, suffix: str | None, rep: FileRep
     _fill(rep, src.stats, run, flight)
     truth, gap = _truth(path, options, run, extra, src.stats, rep)
     cols = concat_columns(run.chunks)
-    _score(rep, cols, np.array(run.kf_vel).reshape(-1, 3), truth, gap, run.est.reboot_back_s)
+    _score(rep, cols, run.kf_velocities(cols), truth, gap, run.est.reboot_back_s)
     if error is None:
         error = _verdict(src, run, rep)
     elif src.stats.damage:

@@ -16,8 +16,10 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from ..decode import POSITION_PRIORITY, USED_MESSAGE_IDS, MavlinkDecoder
-from ..samples import GroundTruth, Sample, geodetic_to_ned
+from ..samples import AttitudeSample, GroundTruth, PositionSample, Sample, ThrustSample, euler_to_quat, geodetic_to_ned
 from . import LogError, ReadStats
+from .fast_decode import (HOT_IDS, SCAN_END, SCAN_NO_MAGIC, SPECS, FastMessage, decode_hot, message_from_record,
+                          scan_buffers, scan_run)
 
 MAGIC_V1, MAGIC_V2 = 0xFE, 0xFD
 IFLAG_SIGNED = 0x01
@@ -27,6 +29,77 @@ _ID_NAMES = {v: k for k, v in USED_MESSAGE_IDS.items()} | {SIMSTATE_ID: "SIMSTAT
 # Position messages made redundant once the best position source is locked (never decoded then).
 _BEST = POSITION_PRIORITY[0]
 _LOWER_POSITION_IDS = {USED_MESSAGE_IDS[n]: n for n in POSITION_PRIORITY[1:]}
+
+
+_LOWER_KEYS = {i: f"{n} (position taken from {_BEST})" for i, n in _LOWER_POSITION_IDS.items()}
+_WANTED_ARR = np.array(sorted(WANTED_IDS), dtype=np.int64)
+
+
+def _handle(dec: MavlinkDecoder, msg) -> Sample | None:
+    """``dec.decode(msg)`` for a message of the locked-on vehicle already counted in ``seen``."""
+    name = msg.get_type()
+    try:
+        return getattr(dec, "_" + name.lower())(msg)
+    except (TypeError, ValueError, AttributeError, OverflowError) as exc:
+        dec.ignored[f"{name}: malformed ({type(exc).__name__})"] += 1
+        return None
+
+
+class _Cols:
+    """Per message id, the columns of a bulk-decoded run that the fast path reads (Python lists
+    and float64 rows), and which records are plainly valid (else they take the decoder's path)."""
+
+    __slots__ = ("name", "t", "ok", "pos", "ref", "ref_ok", "lat", "lon", "vel", "thrust", "build", "q")
+
+
+def _attitude_from_euler(c: _Cols, r: int) -> AttitudeSample:
+    # as MavlinkDecoder._attitude
+    return AttitudeSample(c.t[r], euler_to_quat(*c.q[r]))
+
+
+def _attitude_from_quat(c: _Cols, r: int) -> AttitudeSample:
+    # as MavlinkDecoder._attitude_quaternion: q / float(np.linalg.norm(q)); for a real 1-D array
+    # np.linalg.norm is sqrt(q.dot(q)) (both square roots correctly rounded)
+    q = c.q[r]
+    return AttitudeSample(c.t[r], q / math.sqrt(q.dot(q)))
+
+
+def _hot_columns(records: dict[int, np.ndarray]) -> dict[int, _Cols]:
+    out = {}
+    for msgid, rec in records.items():
+        c = _Cols()
+        c.name = SPECS[msgid].name
+        if msgid == 115:
+            c.t = [tu * 1e-6 for tu in rec["time_usec"].tolist()]
+            c.lat, c.lon = rec["lat"].tolist(), rec["lon"].tolist()
+            c.vel = np.stack([rec["vx"], rec["vy"], rec["vz"]], axis=1).astype(float) * 0.01
+        elif msgid != 0:
+            c.t = [tb * 1e-3 for tb in rec["time_boot_ms"].tolist()]
+        if msgid == 32:
+            pos = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(float)
+            ref = np.stack([rec["vx"], rec["vy"], rec["vz"]], axis=1).astype(float)
+            c.pos, c.ref = pos, ref
+            c.ok = np.isfinite(pos).all(axis=1).tolist()
+            c.ref_ok = np.isfinite(ref).all(axis=1).tolist()
+        elif msgid == 30:
+            e = np.stack([rec["roll"], rec["pitch"], rec["yaw"]], axis=1)
+            c.ok = np.isfinite(e).all(axis=1).tolist()
+            c.q = e.astype(float).tolist()  # Python floats, as pymavlink gives them
+            c.build = lambda r, c=c: _attitude_from_euler(c, r)
+        elif msgid == 31:
+            q = np.stack([rec["q1"], rec["q2"], rec["q3"], rec["q4"]], axis=1).astype(float)
+            with np.errstate(all="ignore"):
+                nq = np.sqrt((q * q).sum(axis=1))
+            # plainly a unit quaternion (the decoder's own test, 0.5 < |q| < 2, with a margin)
+            c.ok = (np.isfinite(q).all(axis=1) & (nq > 0.5 + 1e-6) & (nq < 2.0 - 1e-6)).tolist()
+            c.q = q
+            c.build = lambda r, c=c: _attitude_from_quat(c, r)
+        elif msgid == 83:
+            th = rec["thrust"].astype(float)
+            c.ok = (np.isfinite(th) & (th >= 0.0) & (th <= 1.0)).tolist()
+            c.thrust = th.tolist()
+        out[msgid] = c
+    return out
 
 
 def frame_len(data: bytes, k: int) -> int:
@@ -137,8 +210,9 @@ class SimstateTruth:
 class TlogSource:
     """Samples of one vehicle from a tlog, in file order, through the live MavlinkDecoder."""
 
-    def __init__(self, path: str | Path, target_system: int | None = None):
+    def __init__(self, path: str | Path, target_system: int | None = None, fast: bool = True):
         self.path = Path(path)
+        self.fast = fast  # False: every used frame through pymavlink's decode (the reference path)
         self.decoder = MavlinkDecoder(target_system=target_system)
         self.stats = ReadStats()
         self.simstate = SimstateTruth()
@@ -155,9 +229,9 @@ class TlogSource:
         data = self.path.read_bytes()
         if not data:
             raise LogError("empty file (0 bytes)")
-        return self._samples(data)
+        return self._samples(data) if self.fast else self._samples_plain(data)
 
-    def _samples(self, data: bytes) -> Iterator[Sample]:
+    def _samples_plain(self, data: bytes) -> Iterator[Sample]:
         parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
         dec, stats = self.decoder, self.stats
         last_time: float | None = None
@@ -192,6 +266,194 @@ class TlogSource:
                 t = getattr(msg, "time_boot_ms", None)
                 if t is not None and math.isfinite(t):
                     last_time = t * 1e-3
+
+    # --- the fast path -------------------------------------------------------------------------
+    def _runs(self, data: bytes, arr: np.ndarray) -> Iterator[tuple[np.ndarray, ...]]:
+        """Runs of whole frames (starts, ends, msgids, sysids: every frame), in file order, with
+        the damage between them counted exactly as ``scan_frames`` counts it."""
+        stats = self.stats
+        n = len(data)
+        bufs = scan_buffers(n)
+        i = frames = 0
+        while True:
+            c, i, reason = scan_run(arr, i, *bufs)
+            frames += c
+            if c:
+                yield tuple(b[:c].copy() for b in bufs)
+            if reason == SCAN_END:
+                break
+            k = i + 8
+            if reason == SCAN_NO_MAGIC:
+                j = resync(data, k + 1)
+                stats.damaged("damage: bytes that are no MAVLink frame",
+                              f"no MAVLink frame at byte {k}" + (f" (resynchronised at byte {j + 8})" if j is not None
+                                                                else " (nothing readable after it)"))
+                if j is None:
+                    break
+                i = j
+                continue
+            m = data[k]
+            if m == MAGIC_V2 and k + 10 <= n:
+                end = k + 12 + data[k + 1] + (13 if data[k + 2] & IFLAG_SIGNED else 0)
+            elif m == MAGIC_V1 and k + 6 <= n:
+                end = k + 8 + data[k + 1]
+            else:
+                end = n + 1
+            stats.damaged("damage: truncated frame", f"truncated frame at byte {k}: needs {end - k} bytes, "
+                                                      f"{n - k} left")
+            break
+        if 0 < n - i <= 8 and frames:
+            stats.damaged("damage: truncated frame", f"truncated record at byte {i}: {n - i} bytes, no frame")
+        stats.frames += frames
+
+    def _samples(self, data: bytes) -> Iterator[Sample]:
+        """The same samples as ``_samples_plain`` gives to the Estimator, faster: hot frames are
+        CRC-checked and decoded in bulk, and only the latest attitude and thrust before each
+        position (what the Estimator holds) becomes a sample."""
+        parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
+        dec, stats = self.decoder, self.stats
+        arr = np.frombuffer(data, dtype=np.uint8)
+        size = len(data)
+        seen, ignored, other = dec.seen, dec.ignored, dec.other_systems
+        last_time: float | None = None
+        pend_att = pend_thr = None  # the latest good attitude / thrust: [seq, sample or None, build args]
+        not_decoded = stats.not_decoded
+
+        def flush():
+            """The pending attitude and thrust samples, in arrival order."""
+            nonlocal pend_att, pend_thr
+            out = [p for p in (pend_att, pend_thr) if p is not None]
+            if len(out) == 2 and out[0][0] > out[1][0]:
+                out.reverse()
+            pend_att = pend_thr = None
+            return [p[1] if p[1] is not None else p[2](p[3]) for p in out]
+
+        for starts, ends, ids, sysids in self._runs(data, arr):
+            wanted = np.isin(ids, _WANTED_ARR)
+            unw = ids[~wanted]
+            if len(unw):
+                u, first, cnt = np.unique(unw, return_index=True, return_counts=True)
+                for x in np.argsort(first, kind="stable"):
+                    not_decoded[int(u[x])] += int(cnt[x])
+            w = np.flatnonzero(wanted)
+            starts, ends, ids, sysids = starts[w], ends[w], ids[w], sysids[w]
+            hot = np.flatnonzero(np.isin(ids, HOT_IDS))
+            batch = decode_hot(arr, starts[hot], ends[hot], ids[hot])
+            hot_of = np.full(len(ids), -1, np.int64)
+            hot_of[hot] = np.arange(len(hot))
+            cols = _hot_columns(batch.records)
+            ok_l, row_l = batch.ok.tolist(), batch.row.tolist()
+            starts_l, ends_l = starts.tolist(), ends.tolist()
+            for j, (msgid, sysid, h) in enumerate(zip(ids.tolist(), sysids.tolist(), hot_of.tolist())):
+                target = dec.target_system
+                if target is not None:
+                    if sysid != target:  # as the decoder would: counted, never decoded
+                        other[sysid] += 1
+                        ignored["other system"] += 1
+                        continue
+                    if msgid in _LOWER_KEYS and dec.position_source == _BEST:
+                        ignored[_LOWER_KEYS[msgid]] += 1
+                        continue
+                start, end = starts_l[j], ends_l[j]
+                msg = None
+                if h >= 0:
+                    r = row_l[h]
+                    if not ok_l[h]:
+                        msg = self._bad_frame(parser, data, start, end, msgid)
+                        if msg is None:
+                            continue
+                    elif target is not None:  # the locked-on vehicle, decoded in bulk
+                        c = cols[msgid]
+                        if msgid == 32:
+                            if dec.position_source == _BEST:
+                                seen["LOCAL_POSITION_NED"] += 1
+                                t = c.t[r]
+                                if c.ok[r]:
+                                    if pend_att is not None or pend_thr is not None:
+                                        yield from flush()
+                                    self.fraction = end / size
+                                    last_time = t
+                                    yield PositionSample(t, c.pos[r], c.ref[r] if c.ref_ok[r] else None,
+                                                         "LOCAL_POSITION_NED")
+                                else:
+                                    _handle(dec, self._message(batch, msgid, r, arr, start, sysid))
+                                    last_time = t
+                                continue
+                        elif msgid == 30 or msgid == 31:
+                            seen[c.name] += 1
+                            last_time = c.t[r]
+                            if c.ok[r]:
+                                pend_att = [j, None, c.build, r]
+                            else:
+                                s = _handle(dec, self._message(batch, msgid, r, arr, start, sysid))
+                                if s is not None:
+                                    pend_att = [j, s, None, None]
+                            continue
+                        elif msgid == 115:
+                            seen["HIL_STATE_QUATERNION"] += 1
+                            if dec.origin is None or not (c.lat[r] or c.lon[r]):
+                                yield GroundTruth(c.t[r], c.vel[r], None)
+                            else:
+                                s = _handle(dec, self._message(batch, msgid, r, arr, start, sysid))
+                                if s is not None:
+                                    yield s
+                            continue
+                        elif msgid == 83:
+                            seen["ATTITUDE_TARGET"] += 1
+                            last_time = c.t[r]
+                            if c.ok[r]:
+                                pend_thr = [j, ThrustSample(c.t[r], c.thrust[r]), None, None]
+                            else:
+                                s = _handle(dec, self._message(batch, msgid, r, arr, start, sysid))
+                                if s is not None:
+                                    pend_thr = [j, s, None, None]
+                            continue
+                        elif msgid == 0:
+                            seen["HEARTBEAT"] += 1
+                            continue
+                    if msg is None:
+                        msg = self._message(batch, msgid, r, arr, start, sysid)
+                else:
+                    try:
+                        msg = parser.decode(bytearray(data[start:end]))
+                    except mavlink.MAVError as exc:
+                        kind = "CRC error" if "CRC" in str(exc) else "undecodable frame"
+                        stats.damaged(f"damage: {kind}", f"{kind} at byte {start} ({_ID_NAMES.get(msgid, msgid)}): {exc}")
+                        continue
+                # the general path, as _samples_plain
+                self.fraction = end / size
+                if msgid == SIMSTATE_ID:
+                    if dec.target_system is not None and sysid == dec.target_system:
+                        self.simstate.add(msg, last_time, dec.origin, stats)
+                    continue
+                sample = dec.decode(msg)
+                if sample is not None:
+                    if pend_att is not None or pend_thr is not None:
+                        yield from flush()
+                    if not isinstance(sample, GroundTruth):
+                        last_time = sample.t_s
+                    yield sample
+                elif msgid != 0 and sysid == dec.target_system:
+                    t = getattr(msg, "time_boot_ms", None)
+                    if t is not None and math.isfinite(t):
+                        last_time = t * 1e-3
+        if pend_att is not None or pend_thr is not None:
+            yield from flush()
+
+    @staticmethod
+    def _message(batch, msgid: int, r: int, arr: np.ndarray, start: int, sysid: int) -> FastMessage:
+        comp = int(arr[start + 6] if arr[start] == MAGIC_V2 else arr[start + 4])
+        return message_from_record(SPECS[msgid], batch.records[msgid][r], sysid, comp)
+
+    def _bad_frame(self, parser, data: bytes, start: int, end: int, msgid: int):
+        """A hot frame whose CRC failed: counted with pymavlink's own words (None), or, were
+        pymavlink to accept it, its message."""
+        try:
+            return parser.decode(bytearray(data[start:end]))
+        except mavlink.MAVError as exc:
+            kind = "CRC error" if "CRC" in str(exc) else "undecodable frame"
+            self.stats.damaged(f"damage: {kind}", f"{kind} at byte {start} ({_ID_NAMES.get(msgid, msgid)}): {exc}")
+            return None
 
     def finish(self) -> dict:
         """After iteration: the decoder's counts merged into the stats, and SIMSTATE truth."""

@@ -255,7 +255,8 @@ class MavsdkSource(Source):
                             "warning", t)
                 self._clock.reset()
                 self._stamps.clear()
-                asyncio.create_task(self._request_rates(self._tel, self._direct_plugin, self._sysid, "reboot"))
+                self._tasks.append(asyncio.create_task(
+                    self._request_rates(self._tel, self._direct_plugin, self._sysid, "reboot")))
             self._last_att_s = t
             self._clock.add(time.monotonic(), t)
             self._emit(AttitudeSample(t, quat / n), arrival)

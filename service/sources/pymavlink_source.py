@@ -138,7 +138,8 @@ class PymavlinkSource(Source):
                 raise EndpointError(f"{ep}: cannot resolve {ep.host!r}")
             family, _, _, _, addr = infos[0]
             self._peer, self._fixed_peer = addr[:2], True
-            bind = self.bind_host or ("127.0.0.1" if _is_loopback(addr[0]) else ("::" if family == socket.AF_INET6 else "0.0.0.0"))
+            anywhere = "::" if family == socket.AF_INET6 else "0.0.0.0"
+            bind = self.bind_host or ("127.0.0.1" if _is_loopback(addr[0]) else anywhere)
             self._transport, _ = await loop.create_datagram_endpoint(
                 lambda: _Udp(self), local_addr=(bind, self.local_port), family=family)
         elif ep.kind == "tcpout":

@@ -10,13 +10,13 @@ from service.sources.base import parse_connect
 from service.sources.mavsdk_source import MavsdkSource
 from service.sources.pymavlink_source import PymavlinkSource
 
-from conftest import Collect, Plant, free_udp_port, rmse_after, run_daemon
+from daemon_helpers import Collect, Plant, free_udp_port, rmse_after, run_daemon
 
 pytestmark = pytest.mark.network
 
 RATES = {"LOCAL_POSITION_NED": 30.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 10.0}
 SPEED = 4.0
-FLIGHT_S = 34.0  # sim seconds: 20 s to converge, then scored
+FLIGHT_S = 30.0  # sim seconds: 20 s to converge, then 10 s scored
 
 
 def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):

@@ -3,7 +3,6 @@ running, says what happened, and the estimates recover within 5 s of good data."
 
 from __future__ import annotations
 
-import os
 import select
 import socket
 import struct
@@ -17,7 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from service.sources.base import parse_connect
 from service.sources.pymavlink_source import PymavlinkSource
 
-from conftest import Collect, Plant, free_udp_port, rmse_after, run_daemon, split_epochs, velocity_errors
+from daemon_helpers import Collect, Plant, free_udp_port, rmse_after, run_daemon, split_epochs, velocity_errors
 
 pytestmark = pytest.mark.network
 
@@ -85,20 +84,20 @@ def test_rerun_viewer_refusing_connections_does_not_stop_estimation():
 
     closed = free_udp_port()  # nothing listens on this TCP port either (loopback, just probed)
     port = free_udp_port()
-    plant = Plant(f"udpout:127.0.0.1:{port}", speed=4.0, duration_s=40.0)
+    plant = Plant(f"udpout:127.0.0.1:{port}", speed=4.0, duration_s=30.0)
     collect = Collect()
     viewer = RerunSink(f"connect:rerun+http://127.0.0.1:{closed}/proxy")
     plant.start()
     try:
-        daemon, summary = run_daemon(_source(port), [viewer, collect], 26.0 / 4.0)
+        daemon, summary = run_daemon(_source(port), [viewer, collect], 14.0 / 4.0)
     finally:
         plant.stop()
-    err = rmse_after(collect.estimates, collect.truths, 20.0)
-    print(f"refused viewer: {summary.estimates} estimates, RMSE {err:.3f}, sink errors {summary.sink_errors}, "
+    worst, span = _recovered_after(collect.estimates, collect.truths, collect.estimates[0].t_s)
+    print(f"refused viewer: {summary.estimates} estimates, max error after 5 s {worst:.3f} over {span:.1f} s, "
           f"rerun errors {dict(viewer.errors)}")
-    assert summary.estimates > 500
-    assert err is not None and err < 0.25
-    assert collect.closed == 1
+    assert summary.estimates > 300 and collect.closed == 1
+    assert sum(viewer.errors.values()) >= 1  # the sink noticed (and logged) the missing viewer
+    assert worst < RECOVERED_MPS
 
 
 def test_link_silent_for_10_s_then_back():
@@ -109,7 +108,7 @@ def test_link_silent_for_10_s_then_back():
     pause = {}
 
     def silence():
-        time.sleep(5.0)
+        time.sleep(3.0)
         relay.paused.set()
         pause["t0"] = time.monotonic()
         time.sleep(10.0)
@@ -119,7 +118,7 @@ def test_link_silent_for_10_s_then_back():
     plant.start()
     th.start()
     try:
-        daemon, summary = run_daemon(_source(port), [collect], 5.0 + 10.0 + 5.5, link_timeout_s=2.0)
+        daemon, summary = run_daemon(_source(port), [collect], 3.0 + 10.0 + 5.5, link_timeout_s=2.0)
     finally:
         plant.stop()
         relay.close()
@@ -144,15 +143,15 @@ def test_autopilot_reboot_time_goes_back():
     first = Plant(f"udpout:127.0.0.1:{port}", speed=2.0, duration_s=60.0, seed=1)
 
     def reboot():
-        time.sleep(6.0)
+        time.sleep(3.0)
         first.stop()  # the autopilot goes away...
         time.sleep(0.5)
-        Plant(f"udpout:127.0.0.1:{port}", speed=2.0, duration_s=(8.0 - 0.5) * 2.0, seed=2).start()  # ...and boots again
+        Plant(f"udpout:127.0.0.1:{port}", speed=2.0, duration_s=(6.5 - 0.5) * 2.0, seed=2).start()  # ...and boots again
 
     first.start()
     th = threading.Thread(target=reboot, daemon=True)
     th.start()
-    daemon, summary = run_daemon(_source(port), [collect], 6.0 + 8.0)
+    daemon, summary = run_daemon(_source(port), [collect], 3.0 + 6.5)
     th.join(timeout=5.0)
     epochs = split_epochs(collect.estimates)
     truth_epochs = split_epochs(collect.truths)
@@ -185,20 +184,21 @@ def _garbage(n: int) -> list[bytes]:
 def test_garbage_datagrams_mixed_into_the_stream():
     port = free_udp_port()
     relay = Relay(port, garbage=_garbage)
-    plant = Plant(f"udpout:127.0.0.1:{relay.port}", speed=4.0, duration_s=40.0)
+    plant = Plant(f"udpout:127.0.0.1:{relay.port}", speed=4.0, duration_s=30.0)
     collect = Collect()
     plant.start()
     try:
-        daemon, summary = run_daemon(_source(port), [collect], 26.0 / 4.0)
+        daemon, summary = run_daemon(_source(port), [collect], 20.0 / 4.0)
     finally:
         plant.stop()
         relay.close()
-    err = rmse_after(collect.estimates, collect.truths, 20.0)
+    err = rmse_after(collect.estimates, collect.truths, 10.0)
     print(f"garbage: {relay.injected} junk datagrams, RMSE {err:.3f}; source {summary.source}; ignored {summary.ignored}")
     assert relay.injected > 1000
-    assert summary.source["bad frames"] > 100
+    assert summary.source["bad frames"] > 100 and summary.source["truncated frames"] > 100
     assert summary.ignored.get("LOCAL_POSITION_NED: non-finite position", 0) > 50
     assert summary.ignored.get("system 42 (not the target)", 0) > 50
     assert "bad data" in collect.texts() and "system 42" in collect.texts()
-    assert summary.estimates > 500
+    assert summary.estimator.get("reset: time went back (reboot)", 0) == 0
+    assert summary.estimates > 0.9 * 30 * 20.0 * 0.9
     assert err is not None and err < 0.25

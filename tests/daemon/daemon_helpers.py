@@ -1,4 +1,4 @@
-"""Shared helpers of the daemon tests: an in-process plant, a collecting sink, scoring."""
+"""Shared helpers of the daemon tests (imported by them): an in-process plant, a collecting sink, scoring."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from service.daemon import Daemon
 from service.estimator import Estimator, EstimateColumns
@@ -105,11 +104,6 @@ def run_daemon(source, sinks, duration_s: float, paper: bool = False, **kw):
     daemon = Daemon(source, Estimator(paper=paper), sinks, **kw)
     summary = asyncio.run(asyncio.wait_for(daemon.run(duration_s, install_signals=False), duration_s + 30.0))
     return daemon, summary
-
-
-@pytest.fixture
-def collect() -> Collect:
-    return Collect()
 
 
 def wait_until(pred, timeout_s: float, step_s: float = 0.05) -> bool:

@@ -1,0 +1,96 @@
+"""The estimation loop without a network: a raising sink, link loss and recovery, sd_notify, log formats."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import socket
+import time
+
+import numpy as np
+
+from service.daemon import Daemon, SdNotify
+from service.estimator import Estimator
+from service.run_cli import JsonFormatter, KvFormatter
+from service.samples import AttitudeSample, PositionSample
+from service.sources.base import Received, Source
+
+from daemon_helpers import Collect
+
+
+class Scripted(Source):
+    """A source fed by the test through ``_emit``."""
+
+    async def open(self) -> None: ...
+    async def close(self) -> None: ...
+
+
+class Broken(Collect):
+    def estimate(self, est, wall_s: float) -> None:
+        raise OSError("disk full")
+
+
+def _hover(t: float) -> list:
+    return [AttitudeSample(t, np.array([1.0, 0, 0, 0])),
+            PositionSample(t, np.array([0.0, 0.0, -10.0]), np.zeros(3), "LOCAL_POSITION_NED")]
+
+
+def test_a_raising_sink_is_counted_and_the_others_keep_receiving(caplog):
+    good, bad = Collect(), Broken()
+    d = Daemon(Scripted(), Estimator(), [bad, good])
+    with caplog.at_level(logging.WARNING):
+        for i in range(50):
+            for s in _hover(i * 0.02):
+                d.handle(Received(s, time.perf_counter_ns()))
+    assert len(good.estimates) == d.estimates == 50
+    assert d.sink_errors == {"Broken.estimate: OSError": 50}
+    assert sum("sink error" in r.getMessage() for r in caplog.records) == 1  # logged once
+
+
+def test_link_loss_is_reported_and_recovery_too():
+    async def go():
+        src = Scripted()
+        sink = Collect()
+        d = Daemon(src, Estimator(), [sink], link_timeout_s=0.3)
+        run = asyncio.create_task(d.run(None, install_signals=False))
+        for t in range(5):
+            for s in _hover(t * 0.02):
+                src._emit(s)
+        await asyncio.sleep(0.8)  # silence
+        assert d.lost_since is not None
+        for t in range(5, 10):
+            for s in _hover(t * 0.02):
+                src._emit(s)
+        await asyncio.sleep(0.1)
+        d.stop()
+        return await run, sink
+
+    summary, sink = asyncio.run(go())
+    texts = sink.texts()
+    assert summary.link_losses == 1 and "link lost" in texts and "link back after" in texts
+    assert summary.estimates == 10 and sink.closed == 1
+
+
+def test_sd_notify_datagrams(tmp_path):
+    path = str(tmp_path / "n.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(path)
+    n = SdNotify({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())})
+    assert n.watchdog_s == 2.0 and n.send("READY=1")
+    assert srv.recv(100) == b"READY=1"
+    assert SdNotify({}).send("READY=1") is False
+    assert SdNotify({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "5", "WATCHDOG_PID": "1"}).watchdog_s is None  # not us
+    n.close()
+    srv.close()
+
+
+def test_log_formats_are_one_parseable_line():
+    rec = logging.LogRecord("pi_observer.daemon", logging.WARNING, __file__, 1, "link lost", None, None)
+    rec.fields = {"source": "pymavlink udpin://127.0.0.1:14540", "waited_s": 2.5, "n": 3}
+    line = KvFormatter().format(rec)
+    assert "\n" not in line and 'msg="link lost"' in line and 'source="pymavlink udpin://127.0.0.1:14540"' in line
+    assert "waited_s=2.5" in line and "level=warning" in line
+    d = json.loads(JsonFormatter().format(rec))
+    assert d["msg"] == "link lost" and d["n"] == 3 and d["level"] == "warning"

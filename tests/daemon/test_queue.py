@@ -1,0 +1,63 @@
+"""Acceptance (e): a slow sink does not grow memory: the queue stays bounded, drops are counted."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from service.samples import AttitudeSample
+from service.sources.base import Source, parse_connect
+from service.sources.pymavlink_source import PymavlinkSource
+
+from daemon_helpers import Collect, Plant, run_daemon
+
+
+class _Manual(Source):
+    async def open(self) -> None: ...
+    async def close(self) -> None: ...
+
+
+def test_full_queue_drops_the_oldest_and_counts():
+    async def go():
+        src = _Manual(queue_size=4)
+        for i in range(10):
+            src._emit(AttitudeSample(float(i), np.array([1.0, 0, 0, 0])))
+        return src, [(await src.__anext__()).item.t_s for _ in range(4)]
+
+    src, kept = asyncio.run(go())
+    assert kept == [6.0, 7.0, 8.0, 9.0] and src.queue_drops == 6 and src.queue_max == 4
+
+
+class SlowSink(Collect):
+    """A sink that takes 20 ms per estimate (a blocking disk or a viewer that stalls)."""
+
+    def estimate(self, est, wall_s: float) -> None:
+        time.sleep(0.02)
+        super().estimate(est, wall_s)
+
+
+@pytest.mark.network
+def test_slow_sink_keeps_queue_bounded_over_tcp():
+    plant = Plant("tcpin:127.0.0.1:0", speed=4.0, duration_s=60.0)  # TCP: the link hands over big bursts
+    sink = SlowSink()
+    source = PymavlinkSource(parse_connect(f"tcpout://127.0.0.1:{plant.port}"), queue_size=64, rate_report_s=1.0)
+    plant.start()
+    tracemalloc.start()
+    try:
+        daemon, summary = run_daemon(source, [sink], 4.0)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+        plant.stop()
+    print(f"slow sink: {summary.estimates} estimates in {summary.wall_s:.1f} s, queue max {summary.queue_max}, "
+          f"drops {summary.queue_drops}, peak traced memory {peak / 1e6:.1f} MB")
+    assert summary.queue_max <= 64
+    assert summary.queue_drops > 200  # 4x real time offers ~1900 items/s; the sink takes <= 50 estimates/s
+    assert peak < 50e6
+    assert 40 < summary.estimates <= 4.0 / 0.02 + 10  # the sink's pace, and it kept being called
+    assert len(sink.estimates) == summary.estimates
+    assert summary.wall_s < 4.0 + 3.0  # stopped on time although the sink is slow

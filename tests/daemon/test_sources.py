@@ -1,0 +1,163 @@
+"""Sources: connection URLs, MAVLink 1 and 2 over UDP, udpout's fixed port and rate requests, serial."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from service.samples import AttitudeSample, PositionSample
+from service.sources.base import EndpointError, LinkEvent, parse_connect
+from service.sources.mavsdk_source import ClockMap, mavsdk_url
+from service.sources.pymavlink_source import PymavlinkSource
+
+from daemon_helpers import free_udp_port
+
+
+@pytest.mark.parametrize("text, kind, host, port", [
+    ("udpin:127.0.0.1:14540", "udpin", "127.0.0.1", 14540),
+    ("udpin://:14540", "udpin", "127.0.0.1", 14540),  # listening binds loopback unless told otherwise
+    ("udp://0.0.0.0:14540", "udpin", "0.0.0.0", 14540),
+    ("udpout://10.0.0.2:14580", "udpout", "10.0.0.2", 14580),
+    ("tcp:127.0.0.1:5760", "tcpout", "127.0.0.1", 5760),
+    ("tcpout://[::1]:5760", "tcpout", "::1", 5760),
+])
+def test_parse_connect_network_forms(text, kind, host, port):
+    ep = parse_connect(text)
+    assert (ep.kind, ep.host, ep.port) == (kind, host, port)
+
+
+def test_parse_connect_serial_forms_and_errors():
+    assert parse_connect("serial:///dev/ttyACM0:921600").device == "/dev/ttyACM0"
+    assert parse_connect("/dev/ttyS1,57600").baud == 57600
+    assert parse_connect("serial:/dev/ttyUSB0").baud == 57600
+    for bad in ("", "carrier:1:2", "udpout://:14540", "udpin:host:notaport", "udpin:h:70000", "serial://"):
+        with pytest.raises(EndpointError):
+            parse_connect(bad)
+    assert mavsdk_url(parse_connect("udpin:127.0.0.1:14540")) == "udpin://127.0.0.1:14540"
+    assert mavsdk_url(parse_connect("/dev/ttyS1,115200")) == "serial:///dev/ttyS1:115200"
+
+
+def test_clock_map_takes_the_least_delayed_pair():
+    cm = ClockMap()
+    assert cm.to_autopilot(5.0) is None
+    for recv, auto in [(10.003, 1.0), (10.0105, 1.01), (10.0201, 1.02)]:  # delays 3, 0.5, 0.1 ms
+        cm.add(recv, auto)
+    assert cm.to_autopilot(10.0301) == pytest.approx(1.03, abs=1e-9)
+
+
+class Vehicle:
+    """A scripted autopilot on a loopback UDP socket (pymavlink encoder, MAVLink 1 and 2 frames)."""
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.port = self.sock.getsockname()[1]
+        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mavlink2.MAVLink(None)
+        self.rx.robust_parsing = True
+
+    def frame(self, msg, v1: bool = False) -> bytes:
+        buf = msg.pack(self.mav, force_mavlink1=v1)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
+
+    async def recv(self, timeout: float = 3.0):
+        data, addr = await asyncio.wait_for(asyncio.get_running_loop().sock_recvfrom(self.sock, 65535), timeout)
+        return self.rx.parse_buffer(data) or [], addr
+
+
+async def _items(src, n: int, timeout: float = 3.0) -> list:
+    out = []
+    while len(out) < n:
+        out.append((await asyncio.wait_for(src.__anext__(), timeout)).item)
+    return out
+
+
+@pytest.mark.network
+def test_udpout_fixed_local_port_rate_requests_and_both_mavlink_versions():
+    local = free_udp_port()
+
+    async def go():
+        veh = Vehicle()
+        src = PymavlinkSource(parse_connect(f"udpout://127.0.0.1:{veh.port}"), local_port=local,
+                              rates_hz={"LOCAL_POSITION_NED": 30.0}, rate_report_s=0.5)
+        await src.open()
+        try:
+            msgs, addr = await veh.recv()  # PX4 must hear us first; from the fixed port
+            assert addr == ("127.0.0.1", local) and msgs[0].get_type() == "HEARTBEAT"
+            assert msgs[0].get_srcComponent() == 191
+            loop = asyncio.get_running_loop()
+            send = lambda m, v1=False: loop.sock_sendto(veh.sock, veh.frame(m, v1), ("127.0.0.1", local))  # noqa: E731
+            await send(veh.mav.heartbeat_encode(2, 12, 0, 0, 4), v1=True)  # MAVLink 1 heartbeat
+            while True:  # the rate request
+                msgs, _ = await veh.recv()
+                cmds = [m for m in msgs if m.get_type() == "COMMAND_LONG"]
+                if cmds:
+                    break
+            cmd = cmds[0]
+            assert cmd.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL and cmd.param1 == 32
+            assert cmd.param2 == pytest.approx(1e6 / 30.0) and cmd.target_system == 1
+            await send(veh.mav.command_ack_encode(cmd.command, 0, 0, 0, 255, 191))
+            await send(veh.mav.attitude_encode(1500, 0.1, -0.2, 0.3, 0, 0, 0), v1=True)  # MAVLink 1
+            await send(veh.mav.local_position_ned_encode(1520, 1.0, 2.0, -3.0, 0.5, 0.0, 0.0))  # MAVLink 2
+            stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            stranger.sendto(veh.frame(veh.mav.local_position_ned_encode(1530, 9, 9, 9, 0, 0, 0)), ("127.0.0.1", local))
+            stranger.close()
+            items = await _items(src, 4)
+            await asyncio.sleep(0.7)
+            while not src.queue.empty():
+                items.append(src.queue.get_nowait().item)
+        finally:
+            await src.close()
+        return src, items
+
+    src, items = asyncio.run(go())
+    samples = [i for i in items if not isinstance(i, LinkEvent)]
+    events = " | ".join(f"{i.kind}: {i.text}" for i in items if isinstance(i, LinkEvent))
+    att = next(s for s in samples if isinstance(s, AttitudeSample))
+    pos = next(s for s in samples if isinstance(s, PositionSample))
+    assert att.t_s == pytest.approx(1.5) and abs(np.linalg.norm(att.quat_wxyz) - 1) < 1e-9
+    assert pos.t_s == pytest.approx(1.52) and pos.pos_ned.tolist() == [1.0, 2.0, -3.0]
+    assert len([s for s in samples if isinstance(s, PositionSample)]) == 1  # the stranger's was dropped
+    assert src.counts["datagrams from an unexpected address"] == 1
+    assert "connected" in events and "LOCAL_POSITION_NED 30 Hz accepted" in events and "rates measured" in events
+
+
+def test_serial_link_on_a_pty():
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+
+    async def go():
+        veh = Vehicle()
+        src = PymavlinkSource(parse_connect(f"serial://{path}:115200"), rates_hz={})
+        await src.open()
+        try:
+            burst = b"".join([veh.frame(veh.mav.heartbeat_encode(2, 12, 0, 0, 4)),
+                              b"\x00line noise\x01",  # (noise holding a magic byte may take the next frame with it)
+                              veh.frame(veh.mav.attitude_encode(100, 0, 0, 0, 0, 0, 0), v1=True),
+                              veh.frame(veh.mav.local_position_ned_encode(120, 1, 2, 3, 0, 0, 0))])
+            for i in range(0, len(burst), 7):  # a serial link cuts frames anywhere
+                os.write(master, burst[i:i + 7])
+                await asyncio.sleep(0.001)
+            items = []
+            while not {"AttitudeSample", "PositionSample"} <= {type(i).__name__ for i in items}:
+                items += await _items(src, 1)
+            await asyncio.sleep(1.1)  # a heartbeat goes out on the same line
+            out = os.read(master, 4096)
+        finally:
+            await src.close()
+        return items, out, veh
+
+    try:
+        items, out, veh = asyncio.run(go())
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert any(isinstance(i, LinkEvent) and i.kind == "bad data" for i in items)
+    assert any(m.get_type() == "HEARTBEAT" for m in veh.rx.parse_buffer(out) or [])

@@ -91,7 +91,7 @@ class Estimator:
     """Feed samples with ``push``; a PositionSample yields an Estimate (or None when skipped)."""
 
     def __init__(self, flight: FlightConfig | None = None, paper: bool = False, reboot_back_s: float = 1.0,
-                 attitude_stale_s: float = 0.5):
+                 attitude_stale_s: float = 0.5, deferred: bool = False):
         self.flight_config = flight or FlightConfig()
         self.observer = FlightObserver(self.flight_config)
         self.paper = PaperQuadcopter() if paper else None
@@ -105,6 +105,13 @@ class Estimator:
         self.last_source: str | None = None
         self.last_reset_counter: int | None = None
         self.truth: GroundTruth | None = None
+        # Deferred mode (replay): positions that pass the policy are queued and stepped in one
+        # compiled call by flush(), with the same arithmetic as one step() each.
+        if deferred and paper:
+            raise ValueError("deferred stepping runs the flight observer only (paper = False)")
+        self.deferred = deferred
+        self._rows: list[tuple] = []
+        self._force_next = False
 
     def push(self, sample: Sample) -> Estimate | None:
         """Take one sample; returns an Estimate for a position that was used, else None."""
@@ -125,6 +132,10 @@ class Estimator:
 
     def _restart(self, why: str) -> None:
         self.counts[why] += 1
+        if self.deferred:
+            self._force_next = True
+            self.last_t = None
+            return
         self.observer.reset(weights=False)
         if self.paper is not None:
             self.paper = PaperQuadcopter()
@@ -153,6 +164,8 @@ class Estimator:
         dt = self.flight_config.gap_s * 0.5 if first else s.t_s - self.last_t
         if s.t_s - self.quat_t > self.attitude_stale_s:
             self.counts["attitude stale"] += 1
+        if self.deferred:
+            return self._queue(dt, s, first)
         restarts_before = self.observer.counters.restarts
         try:
             est = self.observer.step(dt, s.pos_ned, self.quat, self.thrust)
@@ -171,6 +184,41 @@ class Estimator:
             t_s=s.t_s, vel_ned=est.vel_ned[0], pos_ned=est.pos_ned[0], meas_pos_ned=np.asarray(s.pos_ned, dtype=float),
             weights=est.weights[0], residual=est.residual[0], innovation=est.innovation[0],
             ref_vel_ned=s.ref_vel_ned, paper_vel_ned=paper_v, paper_weights=paper_w, restarted=restarted,
+        )
+
+    def _queue(self, dt: float, s: PositionSample, first: bool) -> None:
+        """Deferred mode: check the row as step() would, and queue it for flush()."""
+        thrust = self.flight_config.hover_thrust if self.thrust is None else self.thrust
+        q = self.quat
+        p = s.pos_ned
+        row = np.array([dt, p[0], p[1], p[2], q[0], q[1], q[2], q[3], thrust], dtype=float)
+        if self.observer.row_error(row) is not None:
+            self.counts["skipped: rejected by the observer"] += 1
+            return None
+        ref = s.ref_vel_ned
+        self._rows.append((row, s.t_s, self._force_next, first, ref))
+        self._force_next = False
+        self.last_t = s.t_s
+        self.counts["estimates"] += 1
+        return None
+
+    def flush(self) -> "EstimateColumns | None":
+        """Deferred mode: step the queued positions in one call; their estimates as columns."""
+        if not self._rows:
+            return None
+        rows = self._rows
+        self._rows = []
+        buf = np.array([r[0] for r in rows])
+        force = np.array([r[2] for r in rows], dtype=bool)
+        first = np.array([r[3] for r in rows], dtype=bool)
+        out, _, restarted, W = self.observer.run(buf, force)
+        self.counts["restart: gap"] += int((restarted & ~first).sum())
+        nan3 = np.full(3, np.nan)
+        return EstimateColumns(
+            t_s=np.array([r[1] for r in rows]), vel_ned=out[:, 0:3].copy(), pos_ned=out[:, 3:6].copy(),
+            meas_pos_ned=buf[:, 1:4].copy(), weights=W, residual=out[:, 6:9].copy(), innovation=out[:, 9:12].copy(),
+            ref_vel_ned=np.array([nan3 if r[4] is None else r[4] for r in rows], dtype=float),
+            paper_vel_ned=None, paper_weights=None, restarted=restarted | first,
         )
 
     def _paper_step(self, dt: float, s: PositionSample, first: bool):

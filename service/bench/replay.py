@@ -56,11 +56,28 @@ def time_read_only(path: Path) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
+def warm_up() -> float:
+    """One-off costs of a process, kept out of both timings: importing rerun and loading (or, on a
+    fresh checkout, compiling) the observer's numba kernels. Returns their time."""
+    import numpy as np
+
+    from ..observer.flight import FlightObserver
+
+    t0 = time.perf_counter()
+    import rerun  # noqa: F401
+
+    row = np.array([[0.02, 0.0, 0.0, -10.0, 1.0, 0.0, 0.0, 0.0, 0.5]])
+    FlightObserver().run(row)
+    FlightObserver().step(0.02, row[0, 1:4], row[0, 4:8], 0.5)
+    return time.perf_counter() - t0
+
+
 def run_replay_bench(messages: int = DEFAULT_MESSAGES) -> dict:
     """Print and return both times, the ratio, and the replay's breakdown."""
     from ..replay.run import ReplayOptions, replay_file
 
     path = make_tlog(messages)
+    t_warm = warm_up()
     t_pm, n = time_recv_match(path)
     t_read, n_samples = time_read_only(path)
     with tempfile.TemporaryDirectory() as tmp:
@@ -77,12 +94,13 @@ def run_replay_bench(messages: int = DEFAULT_MESSAGES) -> dict:
         "recv_match_s": t_pm, "replay_s": t_replay, "ratio": t_pm / t_replay,
         "read_only_s": t_read, "read_only_ratio": t_pm / t_read, "samples": n_samples,
         "estimator_s": est, "estimator_us_per_position": 1e6 * est / max(rep.samples_used, 1),
-        "outputs_s": rep.timings_s.get("outputs", 0.0), "rrd_bytes": rrd_bytes,
+        "outputs_s": rep.timings_s.get("outputs", 0.0), "rrd_bytes": rrd_bytes, "warm_up_s": t_warm,
     }
     print(f"tlog {path} ({n} messages, {rep.samples_used} positions used)")
+    print(f"one-off per process, not in either figure (import rerun, load/compile kernels): {t_warm:.2f} s")
     print(f"pymavlink recv_match() loop, read only:     {t_pm:7.2f} s")
     print(f"pi-observer replay end to end (+ .rrd):     {t_replay:7.2f} s   ratio {out['ratio']:.2f}x")
-    print(f"  of which Estimator.push:                  {est:7.2f} s   ({out['estimator_us_per_position']:.0f} us per position)")
+    print(f"  of which the estimator (policy + observer): {est:5.2f} s   ({out['estimator_us_per_position']:.0f} us per position)")
     print(f"  of which .rrd (send_columns) + scoring:   {out['outputs_s']:7.2f} s")
     print(f"fast reader alone (scan, decode, samples):  {t_read:7.2f} s   ratio {out['read_only_ratio']:.2f}x")
     return out

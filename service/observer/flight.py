@@ -266,3 +266,35 @@ class FlightObserver:
             c.track_resets += int(counts[2])
         return FlightEstimate(vel_ned=out[:, 0:3], pos_ned=out[:, 3:6], weights=self.W.copy(), residual=out[:, 6:9],
                               innovation=out[:, 9:12], rejected=flags[:, 0:3], adapting=flags[:, 3])
+
+    def run(self, rows: np.ndarray, force_restart: np.ndarray | None = None):
+        """Step one run (N = 1) through K samples in one call, exactly as K calls of step() (with
+        ``reset()`` before the samples marked in ``force_restart``). ``rows`` (K, 9): dt, pos (3),
+        quat (4), thrust, each row already valid (``row_error`` is None). Returns (out (K, 12):
+        vel, model position, residual, innovation; flags (K, 4): rejected (3), adapting;
+        restarted (K,); weights (K, 6))."""
+        if self.N != 1:
+            raise ValueError("FlightObserver.run is for one run (batch = 1)")
+        rows = np.ascontiguousarray(rows, dtype=float)
+        K = rows.shape[0]
+        force = np.zeros(K, dtype=np.bool_) if force_restart is None else np.ascontiguousarray(force_restart, dtype=np.bool_)
+        out, flags = np.empty((K, 12)), np.empty((K, 4), dtype=np.bool_)
+        restarted, W_hist = np.empty(K, dtype=np.bool_), np.empty((K, N_WEIGHTS))
+        counts = np.zeros(3, dtype=np.int64)
+        if self.process_noise.shape != (1,) or not self.process_noise.flags.c_contiguous:
+            self.process_noise = np.ascontiguousarray(np.broadcast_to(np.asarray(self.process_noise, dtype=float).ravel(), (1,)))
+        d = self.disc
+        _k.run_kernel(rows, force, self.adapt, self._prm, d.lam, d.V, d.Vinv, d.c, d.l, self._lo, self._hi,
+                      self.process_noise, self.chi, self.last_in, self.kf_x, self.kf_P, self.started,
+                      self.since_start, self.gated_run, self.W, self.P, out, flags, restarted, W_hist, counts)
+        c = self.counters
+        c.steps += K
+        c.restarts += int(counts[0])
+        c.gated += int(counts[1])
+        c.track_resets += int(counts[2])
+        return out, flags, restarted, W_hist
+
+    def row_error(self, row: np.ndarray) -> str | None:
+        """Why one packed input row (9,) would be rejected by step(), or None if it is valid."""
+        code = _k.validate(row.reshape(1, 9))
+        return self._ERRORS[code] if code else None

@@ -160,9 +160,10 @@ class _Run:
     """State of one file's replay: estimator, baseline, truth and estimate columns."""
 
     def __init__(self, flight, options: ReplayOptions):
-        self.est = Estimator(flight)
+        # Deferred stepping: the policy runs per sample, the observer once per chunk of positions
+        # (the same arithmetic as the live daemon's one step per sample; tests compare them).
+        self.est = Estimator(flight, deferred=True)
         self.flight = flight
-        self.pending: list[Estimate] = []
         self.chunks: list[EstimateColumns] = []
         self.truth_t: list[float] = []
         self.truth_v: list[np.ndarray] = []
@@ -174,7 +175,7 @@ class _Run:
         """Push every sample (the baseline runs afterwards, on the positions the observer used:
         ``kf_velocities``)."""
         push, pacer, clock = self.est.push, self.pacer, time.perf_counter
-        pending, truth_t, truth_v = self.pending, self.truth_t, self.truth_v
+        truth_t, truth_v, queued = self.truth_t, self.truth_v, self.est._rows
         n = 0
         t_est = 0.0
         try:
@@ -185,21 +186,21 @@ class _Run:
                 if ts is PositionSample:
                     self.positions += 1
                     c0 = clock()
-                    e = push(s)
+                    push(s)
                     t_est += clock() - c0
                     n += 1
                     if n & 255 == 0:
                         progress()
+                    if pacer is not None or len(queued) >= _CHUNK:
+                        c0 = clock()
+                        self.flush()
+                        t_est += clock() - c0
+                        queued = self.est._rows
                 else:
                     if ts is GroundTruth:
                         truth_t.append(s.t_s)
                         truth_v.append(s.vel_ned)
-                    e = push(s)  # attitude, thrust, truth: held by the Estimator
-                if e is not None:
-                    pending.append(e)
-                    if len(pending) >= _CHUNK:
-                        self.flush()
-                        pending = self.pending
+                    push(s)  # attitude, thrust, truth: held by the Estimator
         finally:
             self.t_est += t_est
 
@@ -211,33 +212,9 @@ class _Run:
         return cv_kf_velocities(cols.t_s, cols.meas_pos_ned, cols.restarted, KF_CV_Q, self.flight.position_noise_m)
 
     def flush(self) -> None:
-        if self.pending:
-            self.chunks.append(_columns(self.pending))
-            self.pending = []
-
-
-_NAN3 = np.full(3, np.nan)
-
-
-def _columns(estimates: list[Estimate]) -> EstimateColumns:
-    """EstimateColumns.from_estimates (the same values), faster for the usual estimates without
-    the paper observer."""
-    if not estimates or any(e.paper_vel_ned is not None for e in estimates):
-        return EstimateColumns.from_estimates(estimates)
-    K = len(estimates)
-
-    def cat(arrays, w):
-        return np.concatenate(arrays).astype(float, copy=False).reshape(K, w)
-
-    return EstimateColumns(
-        t_s=np.array([e.t_s for e in estimates], dtype=float),
-        vel_ned=cat([e.vel_ned for e in estimates], 3), pos_ned=cat([e.pos_ned for e in estimates], 3),
-        meas_pos_ned=cat([e.meas_pos_ned for e in estimates], 3), weights=cat([e.weights for e in estimates], 6),
-        residual=cat([e.residual for e in estimates], 3), innovation=cat([e.innovation for e in estimates], 3),
-        ref_vel_ned=cat([_NAN3 if e.ref_vel_ned is None else e.ref_vel_ned for e in estimates], 3),
-        paper_vel_ned=None, paper_weights=None,
-        restarted=np.array([e.restarted for e in estimates], dtype=bool),
-    )
+        cols = self.est.flush()
+        if cols is not None:
+            self.chunks.append(cols)
 
 
 def _outputs_for(path: str | None, stem: str | None) -> str | None:

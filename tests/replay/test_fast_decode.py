@@ -184,14 +184,34 @@ def test_offline_cv_kf_on_a_replay_equals_stepping(plant):
     np.testing.assert_allclose(cv_kf_velocities(t, y, rs, 1.0, 0.3), _kf_by_steps(t, y, rs), rtol=0, atol=1e-12)
 
 
-def test_fast_columns_equal_from_estimates(plant):
+def test_deferred_stepping_equals_one_step_per_sample(plant):
+    """Replay's deferred Estimator (one compiled call per chunk) gives exactly the live path's estimates."""
     from service.estimator import EstimateColumns
-    from service.replay.run import _columns
+    from service.samples import PositionSample
 
-    est = Estimator()
-    ests = [e for s in TlogSource(plant) if (e := est.push(s)) is not None]
-    a, b = _columns(ests), EstimateColumns.from_estimates(ests)
-    for f in ("t_s", "vel_ned", "pos_ned", "meas_pos_ned", "weights", "residual", "innovation", "restarted"):
-        assert np.array_equal(getattr(a, f), getattr(b, f)) and getattr(a, f).dtype == getattr(b, f).dtype, f
-    assert np.array_equal(a.ref_vel_ned, b.ref_vel_ned, equal_nan=True)
-    assert a.paper_vel_ned is None and b.paper_vel_ned is None
+    samples = list(TlogSource(plant))
+    # a reboot, a duplicate, an out-of-order sample and a gap, so the policy's restarts are covered
+    pos = [i for i, s in enumerate(samples) if isinstance(s, PositionSample)]
+    k = pos[len(pos) // 2]
+    s0 = samples[k]
+    samples.insert(k + 1, s0)  # duplicate
+    samples.insert(k + 2, PositionSample(s0.t_s - 0.3, s0.pos_ned, None, s0.source))  # out of order
+    late = [PositionSample(s.t_s - 30.0, s.pos_ned, s.ref_vel_ned, s.source) for s in samples[k + 3:k + 400]
+            if isinstance(s, PositionSample)]
+    samples[k + 3:k + 3] = late  # time goes back by 30 s: a reboot
+    live, deferred = Estimator(), Estimator(deferred=True)
+    ests = [e for s in samples if (e := live.push(s)) is not None]
+    chunks = []
+    for i, s in enumerate(samples):
+        deferred.push(s)
+        if i % 5000 == 0 and (c := deferred.flush()) is not None:
+            chunks.append(c)
+    chunks.append(deferred.flush())
+    a = EstimateColumns.from_estimates(ests)
+    b = {f: np.concatenate([getattr(c, f) for c in chunks]) for f in ("t_s", "vel_ned", "pos_ned", "meas_pos_ned",
+                                                                      "weights", "residual", "innovation", "restarted",
+                                                                      "ref_vel_ned")}
+    for f, v in b.items():
+        assert np.array_equal(getattr(a, f), v, equal_nan=True), f
+    assert live.counts == deferred.counts
+    assert live.counts["reset: time went back (reboot)"] == 1 and live.counts["skipped: duplicate"] >= 1

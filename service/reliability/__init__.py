@@ -1,0 +1,1 @@
+"""Reliability tooling: the long fuzz run (``scripts/fuzz``) and the soak (``scripts/soak``); see docs/RELIABILITY.md."""

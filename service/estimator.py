@@ -7,8 +7,9 @@ thrust setpoint are held between their own samples. Policy (docs/observer.md, "R
 - no estimate until an attitude has arrived (the physical input is required);
 - a position with the same time as the last one is a duplicate: skipped, counted;
 - a position older than the last by less than ``reboot_back_s`` is out of order: skipped, counted;
-- time going back by more than that, or ODOMETRY's reset_counter changing, or the position source
-  changing, is a reboot/reset: the observer restarts (weights kept), counted;
+- time going back by more than that for ``reboot_confirm`` (3) positions in a row (the first ones
+  skipped: one stale packet is not a reboot), or ODOMETRY's reset_counter changing, or the
+  position source changing, is a reboot/reset: the observer restarts (weights kept), counted;
 - a gap longer than the flight observer's ``gap_s`` restarts its filters (counted there);
 - a sample the observer rejects (non-finite) is skipped and counted, the state untouched.
 """
@@ -91,11 +92,13 @@ class Estimator:
     """Feed samples with ``push``; a PositionSample yields an Estimate (or None when skipped)."""
 
     def __init__(self, flight: FlightConfig | None = None, paper: bool = False, reboot_back_s: float = 1.0,
-                 attitude_stale_s: float = 0.5, deferred: bool = False):
+                 attitude_stale_s: float = 0.5, deferred: bool = False, reboot_confirm: int = 3):
         self.flight_config = flight or FlightConfig()
         self.observer = FlightObserver(self.flight_config)
         self.paper = PaperQuadcopter() if paper else None
         self.reboot_back_s = reboot_back_s
+        self.reboot_confirm = reboot_confirm
+        self._back = 0  # positions in a row that were far older than the last one
         self.attitude_stale_s = attitude_stale_s
         self.counts: Counter[str] = Counter()
         self.quat: np.ndarray | None = None
@@ -159,7 +162,14 @@ class Estimator:
                 if -dt < self.reboot_back_s:
                     self.counts["skipped: out of order"] += 1
                     return None
+                # Far back: a reboot, or one stale packet. Believe a reboot only when
+                # ``reboot_confirm`` positions in a row agree (the first ones are skipped).
+                self._back += 1
+                if self._back < self.reboot_confirm:
+                    self.counts["skipped: older than the last by more than reboot_back_s"] += 1
+                    return None
                 self._restart("reset: time went back (reboot)")
+            self._back = 0
         first = self.last_t is None
         dt = self.flight_config.gap_s * 0.5 if first else s.t_s - self.last_t
         if s.t_s - self.quat_t > self.attitude_stale_s:

@@ -159,3 +159,19 @@ def test_a_position_spike_is_gated_and_kept_out_of_the_weights():
     # believing a 513 m jump would move it by metres per second.
     assert worst < 0.05
     assert np.linalg.norm(clean.W - spiked.W) < 1e-3 * np.linalg.norm(clean.W)
+
+
+def test_one_stale_packet_is_not_a_reboot_but_three_are():
+    from service.estimator import Estimator
+    from service.samples import AttitudeSample, PositionSample
+
+    est = Estimator()
+    est.push(AttitudeSample(0.0, np.array([1.0, 0.0, 0.0, 0.0])))
+    for k in range(100):
+        est.push(PositionSample(10.0 + 0.02 * k, np.array([0.0, 0.0, -10.0]), None, "LOCAL_POSITION_NED"))
+    assert est.push(PositionSample(3.0, np.zeros(3), None, "LOCAL_POSITION_NED")) is None  # one stale packet
+    assert est.push(PositionSample(12.0, np.array([0.0, 0.0, -10.0]), None, "LOCAL_POSITION_NED")) is not None
+    assert est.counts["reset: time went back (reboot)"] == 0
+    outs = [est.push(PositionSample(0.5 + 0.02 * k, np.zeros(3), None, "LOCAL_POSITION_NED")) for k in range(3)]
+    assert outs[0] is None and outs[1] is None and outs[2] is not None and outs[2].restarted
+    assert est.counts["reset: time went back (reboot)"] == 1

@@ -68,7 +68,11 @@ def test_ardupilot_sitl_time_from_time_boot_ms_and_simstate_truth():
     rep = replay_file(ARDUPILOT)
     assert rep.error is None, rep.error
     assert rep.truth_source.startswith("SIMSTATE")
-    assert rep.resets == {"reset: time went back (reboot)": 1}
+    # the one step back (> 1 s) is a single stale sample, not a reboot: it and the next two, still
+    # older than the last one used, are skipped; no reset (a reboot needs 3 in a row, far back)
+    assert rep.resets == {}
+    assert rep.skipped["skipped: older than the last by more than reboot_back_s"] == 1
+    assert rep.skipped["skipped: out of order"] == 2
     assert 200 < rep.duration_s < 210 and rep.samples_used > 790
     assert rep.rmse_vs_truth_mps is not None and rep.rmse_vs_log_mps is not None
     truth_t, truth_v = src.finish()["truth"]

@@ -166,6 +166,11 @@ class Daemon:
                     signals.append(sig)
                 except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
                     pass
+        from .observer.flight import warm_up
+
+        took = warm_up()  # before serving: the first sample must not wait for a compiler
+        if took > 1.0:
+            log.info("observer kernels compiled", extra={"fields": {"seconds": round(took, 1)}})
         self._t0 = time.monotonic()
         try:
             await self.source.open()
@@ -342,10 +347,15 @@ def build_source(cfg) -> Source:
                             queue_size=cfg.loop.queue_size)
     from .sources.pymavlink_source import PymavlinkSource
 
+    signing = None
+    if s.signing_key:
+        from .sources.signing import Signing
+
+        signing = Signing.from_file(s.signing_key, s.signing_link_id)  # SigningKeyError: a clear reason
     return PymavlinkSource(ep, target_system=target, position_source=s.position_source, rates_hz=s.rates,
                            local_port=s.local_port, bind_host=s.bind_host or None, own_system_id=s.system_id,
                            own_component_id=s.component_id, rate_report_s=s.rate_report_s,
-                           queue_size=cfg.loop.queue_size)
+                           queue_size=cfg.loop.queue_size, signing=signing)
 
 
 class SinkSetupError(ValueError):

@@ -23,7 +23,7 @@ OVERRIDES = {
     "queue_size": ("loop", "queue_size"), "link_timeout": ("loop", "link_timeout_s"),
     "rerun": ("sinks", "rerun"), "rerun_save": ("sinks", "rerun_save"), "csv": ("sinks", "csv"),
     "jsonl": ("sinks", "jsonl"), "mavlink_out": ("sinks", "mavlink_out"),
-    "log_format": ("log", "format"), "log_level": ("log", "level"),
+    "log_format": ("log", "format"), "log_level": ("log", "level"), "signing_key": ("source", "signing_key"),
 }
 
 
@@ -57,6 +57,9 @@ def add_run_command(sub) -> None:
     p.add_argument("--config", type=Path, default=CONFIG_DIR / "service.toml", metavar="FILE",
                    help="service configuration (default: config/service.toml)")
     p.add_argument("--connect", metavar="URL", help="telemetry link [source.connect]")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes or 64 hex digits, mode 0600): unsigned and wrongly "
+                        "signed frames are rejected and counted [source.signing_key]")
     p.add_argument("--source", choices=SOURCES, help="how the link is read [source.kind]")
     p.add_argument("--local-port", type=int, metavar="PORT", help="udpout: fixed local port [source.local_port]")
     p.add_argument("--target-system", type=int, metavar="N", help="vehicle system id, 0 = first autopilot [source.target_system]")
@@ -188,6 +191,14 @@ def _cmd_run(args) -> int:
         print(f"pi-observer run: error: {exc}", file=sys.stderr)
         return 2
     setup_logging(cfg.log.format, cfg.log.level)
+    if cfg.source.signing_key:
+        from .sources.signing import SigningKeyError, load_key
+
+        try:
+            load_key(cfg.source.signing_key)
+        except SigningKeyError as exc:
+            print(f"pi-observer run: error: source.signing_key: {exc}", file=sys.stderr)
+            return 2
     try:
         from .daemon import build_sinks
 

@@ -59,6 +59,8 @@ class SourceConfig:
     mavsdk_thrust: bool = True
     mavsdk_truth: bool = True
     rates: dict = field(default_factory=lambda: dict(DEFAULT_RATES_HZ))
+    signing_key: str = ""  # MAVLink 2 signing key file (mode 0600); "" = signing off
+    signing_link_id: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in SOURCES:

@@ -298,3 +298,15 @@ class FlightObserver:
         """Why one packed input row (9,) would be rejected by step(), or None if it is valid."""
         code = _k.validate(row.reshape(1, 9))
         return self._ERRORS[code] if code else None
+
+
+def warm_up() -> float:
+    """Load the observer's compiled kernels now (the first run on a machine compiles them, which
+    takes tens of seconds), so that the first telemetry sample is not delayed. Returns seconds."""
+    import time
+
+    t0 = time.perf_counter()
+    row = np.array([[0.02, 0.0, 0.0, -10.0, 1.0, 0.0, 0.0, 0.0, 0.5]])
+    FlightObserver().step(0.02, row[0, 1:4], row[0, 4:8], 0.5)
+    FlightObserver().run(row)
+    return time.perf_counter() - t0

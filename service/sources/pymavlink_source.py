@@ -71,7 +71,7 @@ class PymavlinkSource(Source):
                  rates_hz: dict[str, float] | None = None, local_port: int = 14541, bind_host: str | None = None,
                  own_system_id: int = 1, own_component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER,
                  rate_report_s: float = 5.0, heartbeat_s: float = 1.0, reconnect_s: float = 1.0,
-                 queue_size: int = 1024):
+                 queue_size: int = 1024, signing=None):
         super().__init__(queue_size)
         self.endpoint = endpoint
         self.decoder = MavlinkDecoder(target_system, position_source)
@@ -99,6 +99,10 @@ class PymavlinkSource(Source):
         self._known_others: set[int] = set()
         self._garbage_reported = 0.0
         self.granted: dict[str, str] = {}
+        if signing is not None:  # MAVLink 2 signing: unsigned and wrongly signed frames rejected, counted
+            from .signing import enable
+
+            enable(self, signing)
 
     @staticmethod
     def _parser(sysid: int, compid: int) -> mavlink2.MAVLink:
@@ -124,6 +128,8 @@ class PymavlinkSource(Source):
         out = dict(self.decoder.ignored)
         for sysid, n in self.decoder.other_systems.items():
             out[f"system {sysid} (not the target)"] = n
+        if hasattr(self, "signing_counts"):
+            out.update({f"signing: {k}": v for k, v in self.signing_counts().items() if k != "accepted"})
         return out
 
     # -- opening and closing -----------------------------------------------------------------

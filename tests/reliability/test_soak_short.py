@@ -1,0 +1,28 @@
+"""A short soak: 10 simulated minutes at 250 Hz through the daemon pipeline (in memory, see
+service/reliability/soak.py). Memory growth stays bounded and the weights finite and bounded
+throughout; the long soak is ``scripts/soak``."""
+
+import math
+
+import numpy as np
+import pytest
+
+from service.estimator import Estimator
+from service.reliability.soak import soak
+
+pytestmark = pytest.mark.slow
+
+
+def test_ten_simulated_minutes_at_250_hz():
+    res = soak(600.0, wall_limit_s=300.0, sample_s=60.0, warmup_s=60.0)
+    print("\n" + "\n".join(res.lines()))
+    assert res.stopped_by == "the simulated duration"
+    assert res.estimates >= 0.95 * 250 * 600
+    assert res.growth_mb < 5.0  # of the 20 MB allowed over 24 h
+    lo, hi = Estimator().flight_config.bounds()
+    for s in res.samples:
+        assert math.isfinite(s.w_norm) and s.w_absmax <= float(np.max(np.abs(np.concatenate([lo, hi]))))
+        assert s.queue_max <= 1  # drained after every datagram
+    errs = [s.err_rms_mps for s in res.samples[1:] if s.err_rms_mps is not None]
+    assert errs and max(errs) < 0.5
+    assert res.summary.sink_errors == {} and res.summary.queue_drops == 0

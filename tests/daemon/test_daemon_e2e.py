@@ -37,12 +37,27 @@ def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
     print(f"pymavlink e2e: {summary.estimates} estimates, RMSE after 20 s {err:.4f} m/s (EKF reference {ref:.4f})")
     assert err is not None and math.isfinite(err)
     assert 0.01 < err < 0.25, err
+    # ... and matches the accuracy benchmark for that scenario at the daemon's rate (within 20 %)
+    bench = benchmark_rmse(rate_hz=RATES["LOCAL_POSITION_NED"], duration_s=FLIGHT_S + 4)
+    print(f"accuracy benchmark, figure8 at 30 Hz, same length, 5 seeds: {bench:.4f} m/s")
+    assert abs(err / bench - 1.0) < 0.2, (err, bench)
     assert summary.estimates > 0.9 * 30 * FLIGHT_S * 0.9
     assert summary.sink_errors == {} and summary.queue_drops == 0
     texts = collect.texts()
     assert "rates requested" in texts and "accepted" in texts and "rates measured" in texts
     assert collect.closed == 1
     assert rrd.stat().st_size > 10_000
+
+
+def benchmark_rmse(rate_hz: float, duration_s: float) -> float:
+    """The accuracy benchmark's flight-observer RMSE (after 20 s) on figure8, mean of 5 seeds."""
+    from service.bench.accuracy import Case, prepare, run_causal, scores
+    from service.observer.flight import FlightObserver
+    from sitl_plant.scenario import load_scenario
+
+    s = prepare(load_scenario("figure8"), [1, 2, 3, 4, 5], Case("daemon-rate", 0.05, rate_hz), duration_s=duration_s)
+    vel, _ = run_causal(FlightObserver(batch=5), s)
+    return float(scores(s.t[0], vel, s.vel_true)["rmse"].mean())
 
 
 def rmse_after_ref(collect) -> float:
@@ -73,5 +88,7 @@ def test_mavsdk_source_end_to_end(position_time):
           f"source {summary.source}, ignored {summary.ignored}")
     assert err is not None and math.isfinite(err)
     assert 0.01 < err < 0.25, err
+    bench = benchmark_rmse(rate_hz=RATES["LOCAL_POSITION_NED"], duration_s=FLIGHT_S + 4)
+    assert abs(err / bench - 1.0) < 0.2, (err, bench)  # the accuracy benchmark's figure, within 20 %
     assert summary.samples.get("ThrustSample", 0) > 0 and summary.samples.get("GroundTruth", 0) > 0
     assert "rates requested" in collect.texts()

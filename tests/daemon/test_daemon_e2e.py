@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -46,7 +47,28 @@ def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
     texts = collect.texts()
     assert "rates requested" in texts and "accepted" in texts and "rates measured" in texts
     assert collect.closed == 1
-    assert rrd.stat().st_size > 10_000
+    # the .rrd passes `rerun rrd verify` and holds estimates, reference and weights for the whole run
+    import shutil
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from service.sinks import blueprint as bp
+    from service.sinks.rrd_read import as_array, read_entity
+
+    rerun_cli = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    r = subprocess.run([rerun_cli, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    t, vals = read_entity(rrd, bp.VELOCITY["north"])
+    got = as_array(vals)
+    est_t = np.array([e.t_s for e in collect.estimates])
+    assert len(t) == len(est_t) and np.allclose(t, est_t, atol=1e-6)
+    assert np.allclose(got[:, 0], [e.vel_ned[0] for e in collect.estimates])  # the estimate
+    ref = np.array([np.nan if e.ref_vel_ned is None else e.ref_vel_ned[0] for e in collect.estimates])
+    assert np.allclose(got[:, 1], ref, equal_nan=True)  # the autopilot's reference
+    _, w = read_entity(rrd, bp.WEIGHTS)
+    assert np.allclose(as_array(w), [e.weights for e in collect.estimates])
 
 
 def benchmark_rmse(rate_hz: float, duration_s: float) -> float:

@@ -17,6 +17,7 @@ from service.estimator import Estimate, EstimateColumns
 from service.samples import GroundTruth
 from service.sinks import blueprint as bp
 from service.sinks.rerun_sink import RerunSink, parse_mode, path_segments
+from service.sinks.rrd_read import as_array, read_entity
 
 RERUN = str(Path(__file__).resolve().parents[2] / ".venv" / "bin" / "rerun")
 
@@ -33,27 +34,6 @@ def synthetic(n: int, paper: bool = False, seed: int = 0) -> list[Estimate]:
             paper_vel_ned=rng.normal(size=3) if paper else None,
             paper_weights=rng.normal(size=108) if paper else None, restarted=i in (0, 37)))
     return out
-
-
-def read_entity(path: Path, entity: str, component: str = "Scalars:scalars") -> tuple[np.ndarray, list]:
-    """(autopilot times in s, values per row) of one entity's temporal data in an .rrd, time-sorted."""
-    times, values = [], []
-    for chunk in RrdReader(path).stream():
-        if chunk.entity_path != "/" + entity or chunk.is_static:
-            continue
-        rb = chunk.to_record_batch()
-        if component not in rb.schema.names:
-            continue
-        t = rb.column(bp.TIMELINE).cast(pa.int64()).to_numpy(zero_copy_only=False)
-        times.extend(t / 1e9)
-        values.extend(rb.column(component).to_pylist())
-    order = np.argsort(times, kind="stable")
-    return np.asarray(times)[order], [values[k] for k in order]
-
-
-def as_array(values: list) -> np.ndarray:
-    """Scalars rows -> (K, n) floats with NaN for nulls."""
-    return np.array([[np.nan if x is None else x for x in row] for row in values], dtype=float)
 
 
 def free_tcp_port() -> int:

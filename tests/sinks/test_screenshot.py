@@ -12,7 +12,7 @@ from service.sinks.csv_sink import CsvSink
 from service.sinks.rerun_sink import RerunSink
 from service.sinks.screenshot import feed_from_plant
 
-from test_rerun_sink import as_array, read_entity
+from service.sinks.rrd_read import as_array, read_entity
 
 
 class Both:

@@ -10,9 +10,8 @@ import pytest
 from service.sinks import blueprint as bp
 from service.sinks.csv_sink import CsvSink
 from service.sinks.rerun_sink import RerunSink
-from service.sinks.screenshot import feed_from_plant
-
 from service.sinks.rrd_read import as_array, read_entity
+from service.sinks.screenshot import feed_from_plant
 
 
 class Both:

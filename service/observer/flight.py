@@ -1,7 +1,9 @@
 """The flight observer: the paper's filter-bank observer, extended for a quadcopter in flight.
 
 Per NED axis, the paper's filters N(s)/P(s) turn position y, the measured thrust input u and a
-constant into a regression that is linear in three physical weights (docs/observer.md):
+constant into a regression that is linear in physical weights (docs/observer.md): a thrust
+gain shared by the three axes, a drag per axis and a bias per horizontal axis (the vertical
+bias is gravity, declared):
 
     s^n/P(s) y = W_gain s^{n-2}/P(s) u + W_drag s^{n-1}/P(s) y + W_bias s^{n-2}/P(s) 1,
 
@@ -13,7 +15,8 @@ p' = v (the declared kinematic constraint), v' = W_gain u + W_drag v + W_bias is
 by the measurement with a Kalman gain, and its v is the velocity estimate.
 
 Everything is batched: the state carries a leading dimension N (independent runs), and N = 1
-is the live service. Pure numpy, no I/O.
+is the live service. The per-step arithmetic is a numba-compiled kernel (``_flight_kernel.py``);
+this module holds the configuration, the state and the checks. No I/O.
 """
 
 from __future__ import annotations
@@ -101,25 +104,6 @@ class FlightConfig:
         return np.array([k[0] for k in kinds], dtype=float), np.array([k[1] for k in kinds], dtype=float)
 
 
-def regression_matrix(phi_u: np.ndarray, phi_v: np.ndarray, phi_1: np.ndarray) -> np.ndarray:
-    """Phi (N, 3, N_WEIGHTS): row a maps the weights to s^n/P y_a (minus gravity for down)."""
-    N = phi_u.shape[0]
-    Phi = np.zeros((N, 3, N_WEIGHTS))
-    Phi[:, :, 0] = phi_u
-    Phi[:, 0, 1], Phi[:, 1, 2], Phi[:, 2, 3] = phi_v[:, 0], phi_v[:, 1], phi_v[:, 2]
-    Phi[:, 0, 4] = Phi[:, 1, 5] = phi_1
-    return Phi
-
-
-def model_coefficients(W: np.ndarray, gravity: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-axis (gain, drag, bias), each (N, 3), of v' = gain u + drag v + bias."""
-    N = W.shape[0]
-    gain = np.repeat(W[:, 0:1], 3, axis=1)
-    drag = W[:, 1:4]
-    bias = np.concatenate([W[:, 4:6], np.full((N, 1), gravity)], axis=1)
-    return gain, drag, bias
-
-
 class ModalDiscretisation:
     """Exact discretisation of the companion filter (distinct poles), in modal form.
 
@@ -141,13 +125,6 @@ class ModalDiscretisation:
         """(Ad (N,n,n), Gamma0 (N,n), Gamma1 (N,n)) for intervals dt (N,)."""
         parts = [_k.modal(self.lam, self.V, self.Vinv, self.c, float(h)) for h in np.ravel(dt)]
         return tuple(np.stack([p[j] for p in parts]) for j in range(3))
-
-
-def thrust_vector_ned(quat_wxyz: np.ndarray, thrust: np.ndarray) -> np.ndarray:
-    """u = -thrust * (body z axis in NED): the direction and size of the specific thrust (N, 3)."""
-    w, x, y, z = (quat_wxyz[:, i] for i in range(4))
-    bz = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
-    return -thrust[:, None] * bz
 
 
 def project(W: np.ndarray, P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

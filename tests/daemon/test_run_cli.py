@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -114,8 +115,13 @@ def test_sigterm_exits_0_with_flushed_csv_and_notifies_systemd(tmp_path):
         except (socket.timeout, BlockingIOError):
             pass
 
+    # systemd reads its socket all the time; so does this test (a unix datagram queue holds only a
+    # few messages, and the daemon's non-blocking sends would be dropped once it is full)
+    done = threading.Event()
+    reader = threading.Thread(target=lambda: [drain() for _ in iter(lambda: done.is_set(), True)], daemon=True)
+    reader.start()
     try:
-        assert wait_until(lambda: (drain(), any("WATCHDOG=1" in m for m in messages))[1], 20.0), messages
+        assert wait_until(lambda: any("WATCHDOG=1" in m for m in messages), 20.0), messages
         assert wait_until(lambda: out.exists() and out.stat().st_size > 2000, 10.0)
         time.sleep(1.0)
         proc.send_signal(signal.SIGTERM)
@@ -125,6 +131,8 @@ def test_sigterm_exits_0_with_flushed_csv_and_notifies_systemd(tmp_path):
             proc.kill()
             proc.communicate()
         plant.stop()
+        done.set()
+        reader.join(timeout=2.0)
     drain()
     notify.close()
     assert proc.returncode == 0, err[-2000:]

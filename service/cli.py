@@ -37,6 +37,22 @@ def nonnegative_float(text: str) -> float:
     return v
 
 
+def int_in(lo: int, hi: int | None, what: str):
+    """An argparse type: an integer in [lo, hi] (hi None: no upper bound), named ``what`` in errors."""
+    span = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} {span}, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"expected {what} {span}, got {text!r}")
+        return v
+
+    return parse
+
+
 def float_list(text: str) -> tuple[float, ...]:
     """Comma-separated floats, e.g. '1,1.8' (argparse type)."""
     try:

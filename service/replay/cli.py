@@ -8,7 +8,9 @@ from pathlib import Path
 
 def add_replay_command(sub) -> None:
     """Register the ``replay`` subcommand on the ``pi-observer`` subparsers."""
-    from ..cli import positive_float
+    from ..cli import int_in, positive_float
+
+    _sysid, _jobs = int_in(1, 255, "a system id"), int_in(1, None, "a number of processes")
 
     p = sub.add_parser(
         "replay",
@@ -36,30 +38,6 @@ def add_replay_command(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the report as one JSON line, last")
     p.add_argument("--config", type=Path, metavar="TOML", help="observer configuration (default config/observer.toml)")
     p.set_defaults(func=cmd_replay)
-
-
-def _sysid(text: str) -> int:
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a system id 1..255, got {text!r}") from None
-    if not 1 <= v <= 255:
-        raise argparse.ArgumentTypeError(f"expected a system id 1..255, got {text!r}")
-    return v
-
-
-def _jobs(text: str) -> int:
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of processes >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a number of processes >= 1, got {text!r}")
-    return v
 
 
 def cmd_replay(args) -> int:

@@ -47,7 +47,11 @@ def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
     texts = collect.texts()
     assert "rates requested" in texts and "accepted" in texts and "rates measured" in texts
     assert collect.closed == 1
-    # the .rrd passes `rerun rrd verify` and holds estimates, reference and weights for the whole run
+    check_rrd(rrd, collect)
+
+
+def check_rrd(rrd: Path, collect) -> None:
+    """The .rrd passes `rerun rrd verify` and holds estimates, reference and weights for the whole run."""
     import shutil
     import subprocess
     import sys
@@ -95,16 +99,20 @@ def rmse_after_ref(collect) -> float:
 
 
 @pytest.mark.parametrize("position_time", ["matched"])
-def test_mavsdk_source_end_to_end(position_time):
+def test_mavsdk_source_end_to_end(position_time, tmp_path):
+    from service.sinks.rerun_sink import RerunSink
+
     plant = Plant("udpin:127.0.0.1:0", speed=SPEED, duration_s=FLIGHT_S + 8)
     collect = Collect()
+    rrd = tmp_path / "run.rrd"
     source = MavsdkSource(parse_connect(f"udpout://127.0.0.1:{plant.port}"), rates_hz=RATES,
                           position_time=position_time, rate_report_s=2.0)
     plant.start()
     try:
-        daemon, summary = run_daemon(source, [collect], FLIGHT_S / SPEED + 2.0)
+        daemon, summary = run_daemon(source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / SPEED + 2.0)
     finally:
         plant.stop()
+    check_rrd(rrd, collect)
     err = rmse_after(collect.estimates, collect.truths, 20.0)
     print(f"mavsdk e2e ({position_time}): {summary.estimates} estimates, RMSE after 20 s {err:.4f} m/s, "
           f"source {summary.source}, ignored {summary.ignored}")

@@ -89,8 +89,7 @@ def test_tlog_records_with_wild_stamps_and_frames(tmp_path, records):
 
 
 def test_mutated_real_ulog(tmp_path):
-    if not REAL_ULOG.is_file():
-        pytest.skip(f"{REAL_ULOG} missing (the public logs beside the checkout)")
+    assert REAL_ULOG.is_file(), f"{REAL_ULOG} missing: the public logs sit beside the checkout (CI has them)"
     seed = ulog_seed(REAL_ULOG)
     clean = tmp_path / "clean.ulg"
     clean.write_bytes(seed)

@@ -42,3 +42,22 @@ def converge_time(cols: EstimateColumns, window_s: float = 10.0, tol: float = 0.
     t0 = cols.t_s[0]
     ts = settle_time(cols.t_s - t0, cols.weights, window_s=window_s, tol=tol)
     return ts
+
+
+def scored(estimates: list, truths: list) -> tuple[EstimateColumns, np.ndarray]:
+    """Estimates (a list) as columns, and the truth samples' velocity interpolated at their times."""
+    cols = EstimateColumns.from_estimates(estimates)
+    tt = np.array([g.t_s for g in truths], dtype=float)
+    tv = np.array([g.vel_ned for g in truths], dtype=float).reshape(-1, 3)
+    return cols, truth_at(cols.t_s, tt, tv)
+
+
+def split_epochs(items: list, back_s: float = 1.0) -> list[list]:
+    """Split a time-ordered stream where time goes back by more than back_s (a reboot)."""
+    out, last = [[]], None
+    for it in items:
+        if last is not None and it.t_s < last - back_s:
+            out.append([])
+        out[-1].append(it)
+        last = it.t_s
+    return out

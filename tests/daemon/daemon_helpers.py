@@ -10,8 +10,8 @@ import time
 import numpy as np
 
 from service.daemon import Daemon
-from service.estimator import Estimator, EstimateColumns
-from service.scoring import rmse, truth_at
+from service.estimator import Estimator
+from service.scoring import rmse, scored, split_epochs  # noqa: F401 (split_epochs: for the tests)
 from sitl_plant.cli import PlantOptions, PlantRunner
 
 
@@ -40,32 +40,15 @@ class Collect:
         return "\n".join(t for _, t in self.events)
 
 
-def split_epochs(items, back_s: float = 1.0) -> list[list]:
-    """Split a time-ordered stream where time goes back by more than back_s (a reboot)."""
-    out, last = [[]], None
-    for it in items:
-        if last is not None and it.t_s < last - back_s:
-            out.append([])
-        out[-1].append(it)
-        last = it.t_s
-    return out
-
-
 def velocity_errors(estimates, truths) -> tuple[np.ndarray, np.ndarray]:
     """(t, |v_est - v_truth|) per estimate, truth interpolated at the estimate times (NaN outside)."""
-    cols = EstimateColumns.from_estimates(estimates)
-    tt = np.array([g.t_s for g in truths])
-    tv = np.array([g.vel_ned for g in truths]).reshape(-1, 3)
-    ref = truth_at(cols.t_s, tt, tv)
+    cols, ref = scored(estimates, truths)
     return cols.t_s, np.linalg.norm(cols.vel_ned - ref, axis=1)
 
 
 def rmse_after(estimates, truths, after_s: float) -> float | None:
     """Velocity RMSE against truth over estimates later than after_s past the first one."""
-    cols = EstimateColumns.from_estimates(estimates)
-    tt = np.array([g.t_s for g in truths])
-    tv = np.array([g.vel_ned for g in truths]).reshape(-1, 3)
-    ref = truth_at(cols.t_s, tt, tv)
+    cols, ref = scored(estimates, truths)
     return rmse(cols.vel_ned, ref, cols.t_s >= cols.t_s[0] + after_s)
 
 

@@ -26,9 +26,9 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from service.daemon import Daemon
-from service.estimator import EstimateColumns, Estimator
+from service.estimator import Estimator
 from service.reliability.fuzz import fix_crc
-from service.scoring import rmse, truth_at
+from service.scoring import rmse, scored, split_epochs
 from service.sources.base import parse_connect
 from service.sources.pymavlink_source import PymavlinkSource
 from sitl_plant.cli import PlantOptions, PlantRunner
@@ -261,30 +261,17 @@ def fly(runner: PlantRunner) -> None:
     runner.run()
 
 
-def epochs(items, back_s: float = 1.0) -> list[list]:
-    out, last = [[]], None
-    for it in items:
-        if last is not None and it.t_s < last - back_s:
-            out.append([])
-        out[-1].append(it)
-        last = it.t_s
-    return out
+epochs = split_epochs
 
 
 def errors(estimates, truths) -> tuple[np.ndarray, np.ndarray]:
     """(t, |v_est - v_truth|), truth interpolated at the estimate times."""
-    cols = EstimateColumns.from_estimates(estimates)
-    tt = np.array([g.t_s for g in truths])
-    tv = np.array([g.vel_ned for g in truths]).reshape(-1, 3)
-    ref = truth_at(cols.t_s, tt, tv)
+    cols, ref = scored(estimates, truths)
     return cols.t_s, np.linalg.norm(cols.vel_ned - ref, axis=1)
 
 
 def rmse_between(estimates, truths, t0: float, t1: float = np.inf) -> float:
-    cols = EstimateColumns.from_estimates(estimates)
-    tt = np.array([g.t_s for g in truths])
-    tv = np.array([g.vel_ned for g in truths]).reshape(-1, 3)
-    ref = truth_at(cols.t_s, tt, tv)
+    cols, ref = scored(estimates, truths)
     return rmse(cols.vel_ned, ref, (cols.t_s >= t0) & (cols.t_s <= t1))
 
 

@@ -120,6 +120,7 @@ def weight_figures(t: np.ndarray, W: np.ndarray) -> dict:
     change = np.linalg.norm(W[:, lag:] - W[:, :-lag], axis=-1) / np.maximum(np.linalg.norm(W[:, lag:], axis=-1), 1e-12)
     return {
         "converge_s": None if any(c is None for c in conv) else float(np.mean(conv)),
+        "converge_max_s": None if any(c is None for c in conv) else float(np.max(conv)),  # the slowest seed
         "max_abs_w": float(np.max(np.abs(W))),
         "w_change_10s": float(np.max(change[:, after])) if after.any() else None,
         "finite": bool(np.isfinite(W).all()),
@@ -236,6 +237,8 @@ def format_table(rows: list[dict]) -> str:
             note += f"diverged (non-finite) within {r['diverged_after_s']:.2f} s"
         if r.get("w_change_10s") is not None:
             note += f"dW/10s={100 * r['w_change_10s']:.2f}%"
+            if r.get("converge_max_s") is not None:
+                note += f", slowest seed settled at {r['converge_max_s']:.1f} s"
         lines.append(f"{r['scenario']:<15}{r['case']:<14}{r['estimator']:<11}{r['rmse_n_mps']:8.3f}{r['rmse_e_mps']:8.3f}"
                      f"{r['rmse_d_mps']:8.3f}{r['rmse_mps']:8.3f}{r['ratio_to_kf_cv']:8.2f}{r['ratio_to_oracle']:8.2f}"
                      f"{r['max_err_mps']:8.2f}{conv:>8}{wmax:>9}  {note}")

@@ -12,8 +12,9 @@ import numpy as np
 from numba import njit
 
 # Indices into the float parameter vector ``prm`` (built by FlightObserver from FlightConfig).
-GAP, WARMUP, DEADZONE, R_NOISE, GATE, GATE_MAX, GRAVITY, FORGET, TRACE_MAX, DIST_VAR, DIST_TAU, V0_VAR, MIN_THRUST = range(13)
-N_PRM = 13
+(GAP, WARMUP, DEADZONE, R_NOISE, GATE, GATE_MAX, GRAVITY, FORGET, TRACE_MAX, DIST_VAR, DIST_TAU, V0_VAR, MIN_THRUST,
+ DRAG_SPEED) = range(14)
+N_PRM = 14
 
 
 @njit(cache=True)
@@ -240,8 +241,15 @@ def _step_row(i, row, adapt, prm, lam, V, Vinv, cvec, lcoef, lo, hi, q_proc,
     if active:
         f = prm[FORGET]
         Pw = P[i]
-        PPhiT = Pw @ Phi.T
-        S3 = f * np.eye(3) + Phi @ PPhiT
+        # Drag learns only from an axis moving faster than DRAG_SPEED: below it the drag force is
+        # smaller than the gusts and the closed loop makes v collinear with the control (the
+        # residual above still uses the current drag; this sample just carries no drag information).
+        Phi_u = Phi.copy()
+        for a in range(3):
+            if abs(Phi[a, 1 + a]) < prm[DRAG_SPEED]:
+                Phi_u[a, 1 + a] = 0.0
+        PPhiT = Pw @ Phi_u.T
+        S3 = f * np.eye(3) + Phi_u @ PPhiT
         K = PPhiT @ np.linalg.inv(S3)
         e_dz = np.zeros(3)
         for a in range(3):

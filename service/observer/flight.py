@@ -10,7 +10,8 @@ bias is gravity, declared):
 i.e. y'' = W_gain u + W_drag y' + W_bias, with u the specific-thrust direction in NED
 (-thrust * body z axis), so gravity and thrust enter the vertical axis. The weights are adapted
 by a normalised least-squares law with forgetting, a dead zone sized from the position noise,
-a covariance bound and projection onto physical bounds. The physics-informed model
+a covariance bound, projection onto physical bounds and an excitation gate (a drag learns only
+while its axis moves faster than ``drag_min_speed_mps``). The physics-informed model
 p' = v (the declared kinematic constraint), v' = W_gain u + W_drag v + W_bias is then corrected
 by the measurement with a Kalman gain, and its v is the velocity estimate.
 
@@ -61,6 +62,7 @@ class FlightConfig:
     initial_velocity_std: float = 2.0  # m/s, velocity uncertainty at a (re)start
     disturbance_std: float = 0.1  # m/s^2, std of the acceleration the model cannot know (gusts)
     disturbance_tau_s: float = 2.0  # its correlation time
+    drag_min_speed_mps: float = 0.2  # drag learns on an axis only while its filtered speed (m/s) exceeds this
 
     def __post_init__(self) -> None:
         poles = np.asarray(self.poles, dtype=complex)
@@ -76,7 +78,7 @@ class FlightConfig:
                      "gap_s", "innovation_gate_sigma", "initial_velocity_std", "gravity", "disturbance_tau_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
-        for name in ("dead_zone_sigma", "warmup_s", "disturbance_std", "min_flight_thrust"):
+        for name in ("dead_zone_sigma", "warmup_s", "disturbance_std", "min_flight_thrust", "drag_min_speed_mps"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not self.gate_max_consecutive >= 1:
@@ -178,6 +180,7 @@ class FlightObserver:
         prm[_k.DIST_VAR], prm[_k.DIST_TAU] = c.disturbance_std ** 2, c.disturbance_tau_s
         prm[_k.V0_VAR] = c.initial_velocity_std ** 2
         prm[_k.MIN_THRUST] = c.min_flight_thrust
+        prm[_k.DRAG_SPEED] = c.drag_min_speed_mps
         self._prm = prm
         self.reset(weights=True)
 

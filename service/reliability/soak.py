@@ -1,9 +1,9 @@
-"""Soak: the plant at 250 Hz through the daemon's pipeline for hours of simulated flight, in memory.
+"""Soak: the plant at 250 Hz through the daemon's pipeline for hours of simulated flight.
 
-No sockets: the plant (``PlantRunner``, as fast as possible) sends every frame through an
-in-memory link straight into ``PymavlinkSource._on_datagram`` (one frame per datagram, as PX4
-sends them over UDP); the source's queue is drained into ``Daemon.handle`` (estimator, sinks) after
-every datagram. Sampled every ``--sample-s`` of simulated time: resident memory (psutil RSS),
+No sockets: the plant (``PlantRunner``, as fast as possible, in a child process) hands every
+frame through a pipe to this process, which feeds it to ``PymavlinkSource._on_datagram`` (one
+frame per datagram, as PX4 sends them over UDP) and drains the source's queue into
+``Daemon.handle`` (estimator, sinks) after every datagram. Sampled every ``--sample-s`` of simulated time: resident memory (psutil RSS),
 queue depth, ||W||, max |W| and the velocity error vs the plant's truth. Stops at the simulated
 duration or at the wall-clock limit, whichever comes first, and says which.
 """
@@ -70,10 +70,6 @@ class SoakResult:
         ]
 
 
-class _Stop(Exception):
-    pass
-
-
 class _Sink:
     """Keeps nothing: the latest truth and running sums, so the soak itself does not grow."""
 
@@ -82,9 +78,11 @@ class _Sink:
         self.sq = 0.0
         self.n = 0
         self.w = np.zeros(6)
+        self.t_s = 0.0
 
     def estimate(self, est, wall_s: float) -> None:
         self.w = est.weights
+        self.t_s = est.t_s
         if self.gt is not None and abs(self.gt.t_s - est.t_s) < 0.01:
             d = est.vel_ned - self.gt.vel_ned
             self.sq += float(d @ d)
@@ -100,36 +98,23 @@ class _Sink:
         pass
 
 
-def soak(sim_s: float, wall_limit_s: float = math.inf, sample_s: float = 60.0, warmup_s: float = 60.0,
-         seed: int = 1, scenario: str = "figure8", progress: bool = False) -> SoakResult:
-    from service.daemon import Daemon
-    from service.estimator import Estimator
-    from service.sources.base import parse_connect
-    from service.sources.pymavlink_source import PymavlinkSource
+def _fly(conn, sim_s: float, seed: int, scenario: str, batch_frames: int) -> None:
+    """Child process: the plant as fast as possible; frames go to the parent in batches
+    (lists of whole frames, one datagram each); a final ``("done", sim_s, frames)``."""
     from sitl_plant.cli import PlantOptions, PlantRunner
     from sitl_plant.links import parse_endpoint
 
     logging.getLogger("sitl_plant").setLevel(logging.WARNING)
-    logging.getLogger("pi_observer").setLevel(logging.ERROR)
-    logging.getLogger("service").setLevel(logging.ERROR)
-    proc = psutil.Process()
-    res = SoakResult()
-    src = PymavlinkSource(parse_connect("udpin:127.0.0.1:0"), rates_hz={}, rate_report_s=3600.0, queue_size=1024)
-    sink = _Sink()
-    daemon = Daemon(src, Estimator(), [sink], status_s=math.inf)
-    addr = ("127.0.0.1", 14580)
-    t_wall0 = time.perf_counter()
-    state = {"next": warmup_s, "warm": False}
+    batch: list[bytes] = []
 
     class Link:
         endpoint = parse_endpoint("udpout:127.0.0.1:9")
 
         def send(self, data: bytes) -> None:
-            src._on_datagram(data, addr, time.perf_counter_ns())
-            q = src.queue
-            while not q.empty():
-                daemon.handle(q.get_nowait())
-            res.frames += 1
+            batch.append(data)
+            if len(batch) >= batch_frames:
+                conn.send(batch.copy())
+                batch.clear()
 
         def poll(self, timeout_s):
             return []
@@ -138,54 +123,105 @@ def soak(sim_s: float, wall_limit_s: float = math.inf, sample_s: float = 60.0, w
             pass
 
         def describe(self):
-            return "memory"
+            return "memory (to the soak's daemon process)"
 
-    runner = PlantRunner(PlantOptions(scenario=scenario, out="udpout:127.0.0.1:9", speed=0.0, duration_s=math.inf,
+    runner = PlantRunner(PlantOptions(scenario=scenario, out="udpout:127.0.0.1:9", speed=0.0, duration_s=sim_s,
                                       seed=seed, rates_hz=RATES_250), link=Link())
-    orig_send = runner._send
+    try:
+        st = runner.run()
+        if batch:
+            conn.send(batch)
+        conn.send(("done", st.sim_s, st.frames_sent))
+    except (BrokenPipeError, EOFError, KeyboardInterrupt):  # the parent stopped first
+        pass
+    finally:
+        conn.close()
 
-    def send(frames, tick):
-        orig_send(frames, tick)
-        if tick is None:
-            return
-        t = tick.truth.t_s
-        if t >= state["next"]:
-            gc.collect()
-            rss = proc.memory_info().rss / 2**20
-            if not state["warm"]:
-                state["warm"] = True
-                res.rss_start_mb = rss
-            w = sink.w
-            res.samples.append(SoakSample(t, time.perf_counter() - t_wall0, rss, src.queue_max, float(np.linalg.norm(w)),
-                                          float(np.max(np.abs(w))), math.sqrt(sink.sq / sink.n) if sink.n else None))
-            if not np.isfinite(w).all():
-                raise RuntimeError(f"non-finite weights at sim {t:.1f} s: {w}")
-            sink.sq, sink.n = 0.0, 0
-            src.queue_max = 0
-            state["next"] += sample_s
-            if progress:
-                s = res.samples[-1]
-                print(f"  sim {t / 3600:.3f} h wall {s.wall_s:.0f} s RSS {s.rss_mb:.1f} MB ||W|| {s.w_norm:.3f} "
-                      f"err {s.err_rms_mps}", file=sys.stderr, flush=True)
-        if t >= sim_s:
-            res.stopped_by = "the simulated duration"
-            raise _Stop
-        if time.perf_counter() - t_wall0 > wall_limit_s:
-            res.stopped_by = f"the wall-clock limit ({wall_limit_s:g} s)"
-            raise _Stop
 
-    runner._send = send
+def soak(sim_s: float, wall_limit_s: float = math.inf, sample_s: float = 60.0, warmup_s: float = 60.0,
+         seed: int = 1, scenario: str = "figure8", progress: bool = False, batch_frames: int = 1000) -> SoakResult:
+    """The plant runs in a child process (so it does not share a core with the daemon); this process
+    is the daemon: each frame goes into ``PymavlinkSource._on_datagram`` and the source queue is
+    drained into ``Daemon.handle`` after every frame. RSS and the rest are this process's."""
+    import multiprocessing as mp
+
+    from service.daemon import Daemon
+    from service.estimator import Estimator
+    from service.sources.base import parse_connect
+    from service.sources.pymavlink_source import PymavlinkSource
+
+    logging.getLogger("pi_observer").setLevel(logging.ERROR)
+    logging.getLogger("service").setLevel(logging.ERROR)
+    proc = psutil.Process()
+    res = SoakResult()
+    src = PymavlinkSource(parse_connect("udpin:127.0.0.1:0"), rates_hz={}, rate_report_s=3600.0, queue_size=1024)
+    sink = _Sink()
+    daemon = Daemon(src, Estimator(), [sink], status_s=math.inf)
+    addr = ("127.0.0.1", 14580)
+    ctx = mp.get_context("spawn")
+    rx, tx = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_fly, args=(tx, sim_s, seed, scenario, batch_frames), name="soak-plant", daemon=True)
+    t_wall0 = time.perf_counter()
+    child.start()
+    tx.close()
+    next_sample = warmup_s
+
+    def sample(t: float) -> None:
+        gc.collect()
+        rss = proc.memory_info().rss / 2**20
+        if not res.samples:
+            res.rss_start_mb = rss
+        w = sink.w
+        res.samples.append(SoakSample(t, time.perf_counter() - t_wall0, rss, src.queue_max, float(np.linalg.norm(w)),
+                                      float(np.max(np.abs(w))), math.sqrt(sink.sq / sink.n) if sink.n else None))
+        if not np.isfinite(w).all():
+            raise RuntimeError(f"non-finite weights at sim {t:.1f} s: {w}")
+        sink.sq, sink.n = 0.0, 0
+        src.queue_max = 0
+        if progress:
+            s = res.samples[-1]
+            print(f"  sim {t / 3600:.3f} h wall {s.wall_s:.0f} s RSS {s.rss_mb:.1f} MB ||W|| {s.w_norm:.3f} "
+                  f"err {s.err_rms_mps}", file=sys.stderr, flush=True)
 
     async def main():
+        nonlocal next_sample
+        q = src.queue
+        on_datagram, handle = src._on_datagram, daemon.handle
         try:
-            runner.run()
-        except _Stop:
-            pass
-        if src._rate_task is not None:
-            src._rate_task.cancel()
+            while True:
+                try:
+                    batch = rx.recv()
+                except EOFError:
+                    raise RuntimeError(f"the plant process ended without finishing (exit code {child.exitcode})")
+                if isinstance(batch, tuple):
+                    _, res.sim_s, _ = batch
+                    res.stopped_by = "the simulated duration"
+                    return
+                for f in batch:
+                    on_datagram(f, addr, time.perf_counter_ns())
+                    while not q.empty():
+                        handle(q.get_nowait())
+                res.frames += len(batch)
+                t = sink.t_s
+                if t >= next_sample:
+                    sample(t)
+                    next_sample += sample_s
+                if time.perf_counter() - t_wall0 > wall_limit_s:
+                    res.sim_s = t
+                    res.stopped_by = f"the wall-clock limit ({wall_limit_s:g} s)"
+                    return
+        finally:
+            if src._rate_task is not None:
+                src._rate_task.cancel()
 
-    asyncio.run(main())
-    res.sim_s = runner.stats.sim_s
+    try:
+        asyncio.run(main())
+    finally:
+        rx.close()
+        child.join(timeout=10.0)
+        if child.is_alive():
+            child.terminate()
+            child.join(timeout=5.0)
     res.wall_s = time.perf_counter() - t_wall0
     res.estimates = daemon.estimates
     gc.collect()
@@ -198,7 +234,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="scripts/soak", description="In-memory soak of the daemon pipeline at 250 Hz "
                                 "(see docs/RELIABILITY.md).")
     p.add_argument("--hours", type=float, default=24.0, help="simulated hours to soak (default 24)")
-    p.add_argument("--wall-limit", type=float, default=1800.0, help="stop after this many wall seconds (default 1800)")
+    p.add_argument("--wall-limit", type=float, default=21600.0,
+                   help="stop after this many wall seconds (default 21600: 6 h)")
     p.add_argument("--sample", type=float, default=300.0, help="sample every this many simulated seconds (default 300)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("-v", "--progress", action="store_true")

@@ -113,6 +113,33 @@ def test_weights_bounded_and_frozen_in_a_long_quiet_hover():
     assert np.linalg.norm(est.weights[0] - W_at_100) < 0.01 * np.linalg.norm(W_at_100)
 
 
+def test_drag_learns_only_with_speed_so_a_gusty_hover_leaves_it_alone():
+    """hover_gusts: below drag_min_speed_mps the drag carries no information (docs/observer.md)."""
+    s = prepare(load_scenario("hover_gusts"), [3], CASES[1])
+    dt = np.diff(s.t[0], prepend=s.t[0, 0] - 0.02)
+
+    def fly(cfg):
+        obs = FlightObserver(cfg)
+        W = np.array([obs.step(dt[k], s.pos[0, k], s.quat[0, k], s.thrust[0, k]).weights[0]
+                      for k in range(s.t.shape[1])])
+        return W
+
+    gated, ungated = fly(FlightConfig()), fly(FlightConfig(drag_min_speed_mps=0.0))
+    assert np.all(gated[:, 1:4] == 0.0)  # the prior: no speed, no drag information
+    assert ungated[:, 1:4].min() < -0.5  # without the gate it wanders (the plant's drag is -0.25)
+    lag = 500  # 10 s at 50 Hz
+    change = np.linalg.norm(gated[lag:] - gated[:-lag], axis=1) / np.linalg.norm(gated[lag:], axis=1)
+    assert change[s.t[0, lag:] > 50.0].max() < 0.01
+    assert (np.linalg.norm(ungated[lag:] - ungated[:-lag], axis=1)
+            / np.linalg.norm(ungated[lag:], axis=1))[s.t[0, lag:] > 50.0].max() > 0.02
+
+
+def test_shipped_observer_toml_is_the_defaults():
+    from service.config import load_flight_config
+
+    assert load_flight_config() == FlightConfig()
+
+
 def test_gap_restarts_filters_but_keeps_weights():
     obs = FlightObserver()
     for k in range(50):

@@ -192,6 +192,7 @@ def soak(sim_s: float, wall_limit_s: float = math.inf, sample_s: float = 60.0, w
                 try:
                     batch = rx.recv()
                 except EOFError:
+                    child.join(timeout=5.0)
                     raise RuntimeError(f"the plant process ended without finishing (exit code {child.exitcode})")
                 if isinstance(batch, tuple):
                     _, res.sim_s, _ = batch

@@ -231,6 +231,33 @@ class TlogSource:
             raise LogError("empty file (0 bytes)")
         return self._samples(data) if self.fast else self._samples_plain(data)
 
+    def _decode_frame(self, parser, data: bytes, start: int, end: int, msgid: int):
+        """pymavlink's decode of one frame; None (counted as damage) when it is corrupt."""
+        try:
+            return parser.decode(bytearray(data[start:end]))
+        except mavlink.MAVError as exc:
+            kind = "CRC error" if "CRC" in str(exc) else "undecodable frame"
+            self.stats.damaged(f"damage: {kind}", f"{kind} at byte {start} ({_ID_NAMES.get(msgid, msgid)}): {exc}")
+            return None
+
+    def _general(self, msg, msgid: int, sysid: int, last_time: float | None) -> tuple[Sample | None, float | None]:
+        """A decoded message off the hot path: SIMSTATE truth, a sample, or only the autopilot
+        time it carries. Returns the sample (or None) and the latest autopilot time."""
+        dec = self.decoder
+        if msgid == SIMSTATE_ID:
+            if dec.target_system is not None and sysid == dec.target_system:
+                self.simstate.add(msg, last_time, dec.origin, self.stats)
+            return None, last_time
+        sample = dec.decode(msg)
+        if sample is not None:
+            if not isinstance(sample, GroundTruth):
+                last_time = sample.t_s
+        elif msgid != 0 and sysid == dec.target_system:
+            t = getattr(msg, "time_boot_ms", None)
+            if t is not None and math.isfinite(t):
+                last_time = t * 1e-3
+        return sample, last_time
+
     def _samples_plain(self, data: bytes) -> Iterator[Sample]:
         parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
         dec, stats = self.decoder, self.stats
@@ -247,25 +274,12 @@ class TlogSource:
                 if dec.position_source == _BEST and msgid in _LOWER_POSITION_IDS:
                     dec.ignored[f"{_LOWER_POSITION_IDS[msgid]} (position taken from {_BEST})"] += 1
                     continue
-            try:
-                msg = parser.decode(bytearray(data[start:end]))
-            except mavlink.MAVError as exc:
-                kind = "CRC error" if "CRC" in str(exc) else "undecodable frame"
-                stats.damaged(f"damage: {kind}", f"{kind} at byte {start} ({_ID_NAMES.get(msgid, msgid)}): {exc}")
+            msg = self._decode_frame(parser, data, start, end, msgid)
+            if msg is None:
                 continue
-            if msgid == SIMSTATE_ID:
-                if dec.target_system is not None and sysid == dec.target_system:
-                    self.simstate.add(msg, last_time, dec.origin, stats)
-                continue
-            sample = dec.decode(msg)
+            sample, last_time = self._general(msg, msgid, sysid, last_time)
             if sample is not None:
-                if not isinstance(sample, GroundTruth):
-                    last_time = sample.t_s
                 yield sample
-            elif msgid != 0 and sysid == dec.target_system:
-                t = getattr(msg, "time_boot_ms", None)
-                if t is not None and math.isfinite(t):
-                    last_time = t * 1e-3
 
     # --- the fast path -------------------------------------------------------------------------
     def _runs(self, data: bytes, arr: np.ndarray) -> Iterator[tuple[np.ndarray, ...]]:
@@ -414,29 +428,16 @@ class TlogSource:
                     if msg is None:
                         msg = self._message(batch, msgid, r, arr, start, sysid)
                 else:
-                    try:
-                        msg = parser.decode(bytearray(data[start:end]))
-                    except mavlink.MAVError as exc:
-                        kind = "CRC error" if "CRC" in str(exc) else "undecodable frame"
-                        stats.damaged(f"damage: {kind}", f"{kind} at byte {start} ({_ID_NAMES.get(msgid, msgid)}): {exc}")
+                    msg = self._decode_frame(parser, data, start, end, msgid)
+                    if msg is None:
                         continue
                 # the general path, as _samples_plain
                 self.fraction = end / size
-                if msgid == SIMSTATE_ID:
-                    if dec.target_system is not None and sysid == dec.target_system:
-                        self.simstate.add(msg, last_time, dec.origin, stats)
-                    continue
-                sample = dec.decode(msg)
+                sample, last_time = self._general(msg, msgid, sysid, last_time)
                 if sample is not None:
                     if pend_att is not None or pend_thr is not None:
                         yield from flush()
-                    if not isinstance(sample, GroundTruth):
-                        last_time = sample.t_s
                     yield sample
-                elif msgid != 0 and sysid == dec.target_system:
-                    t = getattr(msg, "time_boot_ms", None)
-                    if t is not None and math.isfinite(t):
-                        last_time = t * 1e-3
         if pend_att is not None or pend_thr is not None:
             yield from flush()
 

@@ -3,6 +3,8 @@ logged (once per kind) and counted, and the sink keeps accepting calls."""
 
 from __future__ import annotations
 
+import logging
+from collections import Counter
 from typing import Protocol
 
 from ..estimator import Estimate, EstimateColumns
@@ -30,3 +32,10 @@ class BatchSink(Protocol):
 
     def columns(self, cols: EstimateColumns, truth_t, truth_vel) -> None:
         """All estimates of a run as columns, with the truth stream (arrays, may be empty)."""
+
+
+def count_failure(errors: Counter, kind: str, what: str, path, exc: BaseException, log: logging.Logger) -> None:
+    """The sinks' failure policy: count every ``kind`` of I/O failure, log the first of each."""
+    errors[kind] += 1
+    if errors[kind] == 1:
+        log.warning("%s %s to %s failed (logged once, counted): %s", what, kind, path, exc)

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..estimator import Estimate, EstimateColumns
 from ..samples import GroundTruth
+from .base import count_failure
 from ..scoring import truth_at
 
 log = logging.getLogger(__name__)
@@ -146,6 +147,4 @@ class CsvSink:
         self._f = None
 
     def _fail(self, kind: str, exc: BaseException) -> None:
-        self.errors[kind] += 1
-        if self.errors[kind] == 1:
-            log.warning("csv %s to %s failed (logged once, counted): %s", kind, self.path, exc)
+        count_failure(self.errors, kind, "csv", self.path, exc, log)

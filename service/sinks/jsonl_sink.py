@@ -20,6 +20,7 @@ import numpy as np
 
 from ..estimator import Estimate
 from ..samples import GroundTruth
+from .base import count_failure
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +96,4 @@ class JsonlSink:
         self._f = None
 
     def _fail(self, kind: str, exc: BaseException) -> None:
-        self.errors[kind] += 1
-        if self.errors[kind] == 1:
-            log.warning("jsonl %s to %s failed (logged once, counted): %s", kind, self.path, exc)
+        count_failure(self.errors, kind, "jsonl", self.path, exc, log)

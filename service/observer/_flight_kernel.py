@@ -82,6 +82,7 @@ ODDS_CAP = 20.0  # and they stay within +-this
 WEIGHT_POW = 2.0  # the log-odds relax to this times the log ratio of the models' velocity variances
 LEAD_ODDS = -4.0  # the physics model's log-odds when it starts on the ground (weight 2 %)
 V_PIN = 0.05  # m/s: how still a vehicle on the ground is taken to be
+V_REST = 0.3  # m/s: slower than this, without thrust, the vehicle may be sitting on the ground (_rest)
 NOISE_WARMUP = 25  # second differences before the noise estimate replaces its prior (and outliers are judged)
 V_LOST = 20.0  # m/s: the most velocity a lost track can have missed (two outliers further apart are bad positions)
 MAX_REJECT_S = 5.0  # a run of bad positions longer than this is believed (whatever it says)
@@ -126,6 +127,7 @@ FlightState = namedtuple("FlightState", [
     "z_ground",  # (N,) ground level (down), tracked on the ground
     "climb",  # (N,) consecutive samples of climb evidence
     "lead",  # (N,) bool: on the ground but the detector says airborne (the physics model runs alongside)
+    "rest",  # (N,) bool: in the air by every signal, no thrust known, and at rest (no adaptation: _rest)
 ])
 
 Work = namedtuple("Work", [
@@ -206,7 +208,7 @@ def state_views(f, b, g, N, n, borrow):
         pend_y=_take(f, o, F, (N, 3), borrow), pend_h=_take(f, o, F, (N, 3), borrow),
         out_rate=_take(f, o, F, (N,), borrow), W=_take(f, o, F, (N, 6), borrow), Pw=_take(f, o, F, (N, 6, 6), borrow),
         res_rms=_take(f, o, F, (N, 3), borrow), z_ground=_take(f, o, F, (N,), borrow),
-        climb=_take(g, o, G, (N,), borrow), lead=_take(b, o, B, (N,), borrow),
+        climb=_take(g, o, G, (N,), borrow), lead=_take(b, o, B, (N,), borrow), rest=_take(b, o, B, (N,), borrow),
     )
     return st, o
 
@@ -409,6 +411,7 @@ def _start(st, i, t, y, phase, lcoef, prm, wk):
     the velocity unknown. Weights, noise estimates and process-noise scales are kept (the vehicle
     and its sensors did not change)."""
     _restart_filters(st, i, t, y, lcoef, prm, wk)
+    st.rest[i] = False
     for a in range(3):
         for m in range(2):
             st.x[i, a, m, :] = 0.0
@@ -687,13 +690,16 @@ def _outlier(st, i, a, y, h, nu_bar, Sbar, possible, lcoef, prm, wk, frow, count
         # at a low rate is real, a 500 m spike or a 5 cm jump of the EKF in 0.1 s is not.
         wk.tentative[a] = np.nan
         if possible:
-            # as the lost-track restart would have it: the last two positions' velocity weighed
-            # against each model's own, grown by the miss
-            v_fd, var_fd = (y - st.y_last[i, a]) / h, 2.0 * R / (h * h)
+            # each model's velocity with its miss taken as a velocity error over the interval
+            # (the model's own acceleration kept: the first sample of a manoeuvre it predicts
+            # from the attitude is mostly right), weighed against the model's own, grown by the miss
+            var_fd = 2.0 * R / (h * h)
             v = 0.0
             for m in range(2):
+                v_m = st.x[i, a, m, 1]
+                v_fd = v_m + (y - st.x[i, a, m, 0]) / h
                 var_pr = st.Pm[i, a, m, 1, 1] + (nu_bar / h) ** 2
-                v += st.mu[i, a, m] * (v_fd / var_fd + st.x[i, a, m, 1] / var_pr) / (1.0 / var_fd + 1.0 / var_pr)
+                v += st.mu[i, a, m] * (v_fd / var_fd + v_m / var_pr) / (1.0 / var_fd + 1.0 / var_pr)
             wk.tentative[a] = v
         st.pend[i, a] = True
         st.pend_nu[i, a] = nu_bar
@@ -790,11 +796,12 @@ def _measure(st, i, y, h, pinned, lcoef, prm, wk, orow, frow, counts):
 
 # ----------------------------------------------------------------------------- 3. phases
 @njit(cache=True)
-def _phase(st, i, landed, armed, t, prm, counts):
+def _phase(st, i, landed, armed, t, h, z_prev, prm, counts):
     """Ground / air. Ground while the detector says landed or the vehicle is disarmed (or the
     thrust is below MIN_THRUST); air again only with lift-off evidence (LIFT_M above the ground
     level, or climbing at 0.3 m/s for 2 samples with 5 cm of height), because the detector flips
-    to airborne seconds before the vehicle leaves the ground. Returns whether it lifted off."""
+    to airborne seconds before the vehicle leaves the ground. ``z_prev``: the height estimate at
+    the previous sample. Returns whether it lifted off."""
     low = thrust_valid(st, i, t, prm) and st.thrust[i] < prm[MIN_THRUST]
     said_ground = landed == 1 or armed == 0 or low
     zc = st.x[i, 2, CV, 0]
@@ -837,8 +844,41 @@ def _phase(st, i, landed, armed, t, prm, counts):
         for a in range(3):
             if prm[TWO_MODELS] == 0.0 or st.logodds[i, a] < 0.0:
                 _set_weighting(st, i, a, True, prm)  # (even odds, unless the lift-off already favoured physics)
+        if st.z_ground[i] - z_prev < 0.05 and h > 0.0:
+            _leap(st, i, 2.0 * (zc - z_prev) / h)
         return True
     return False
+
+
+@njit(cache=True, inline="always")
+def _leap(st, i, v_leap):
+    """A lift-off within one interval (a low rate, a fast take-off): the vehicle was at rest at the
+    previous sample, so uniform acceleration from rest (v = 2 dz / h) bounds its vertical speed now
+    better than either model, which both assumed it still sat there; a model that says less takes
+    it, its variance widened by the change."""
+    for m in range(2):
+        v = st.x[i, 2, m, 1]
+        if abs(v_leap) > abs(v) and v_leap * v >= 0.0:
+            dv = v_leap - v
+            st.x[i, 2, m, 1] = v_leap
+            st.Pm[i, 2, m, 1, 1] += 0.25 * dv * dv
+
+
+@njit(cache=True)
+def _rest(st, i, t, prm):
+    """At rest without thrust: every axis's velocity under V_REST with no thrust on the link (an
+    ArduPilot telemetry radio). Nothing then tells a hover from a vehicle that touched down and
+    sits armed before anything says "landed" (no detector on the link; ArduPilot waits seconds
+    before it disarms), and the ground holds against what the model predicts from the attitude:
+    so no adaptation. A hover loses only what the biases would learn at rest (no thrust: the gain
+    is not learned; the drags learn from motion). With thrust, the idle-thrust gate does this."""
+    st.rest[i] = False
+    if st.phase[i] != PHASE_AIR or thrust_valid(st, i, t, prm):
+        return
+    for a in range(3):
+        if abs(st.mu[i, a, PHYS] * st.x[i, a, PHYS, 1] + st.mu[i, a, CV] * st.x[i, a, CV, 1]) >= V_REST:
+            return
+    st.rest[i] = True
 
 
 # ----------------------------------------------------------------------------- 4. regression
@@ -1077,17 +1117,20 @@ def process_position(st, i, prow, in_rows, j0, j1, adapt, prm, d, lo, hi, wk, or
     _take_inputs(st, i, t, in_rows, j0, j1, d, prm, wk)
     pinned = st.phase[i] == PHASE_GROUND and (landed == 1 or armed == 0 or (
         thrust_valid(st, i, t, prm) and st.thrust[i] < prm[MIN_THRUST]))
+    z_prev = st.x[i, 2, CV, 0]
     any_rej = _measure(st, i, y, h, pinned, d.l, prm, wk, orow, frow, counts)
     st.since_start[i] += h
-    lifted = _phase(st, i, landed, armed, t, prm, counts)
+    lifted = _phase(st, i, landed, armed, t, h, z_prev, prm, counts)
+    _rest(st, i, t, prm)
     if lifted or gap:
         # the filter bank restarts at rest: ground contact is not in its model, and over a gap
         # its inputs are not known; the track (the Kalman filters) goes on
         _restart_filters(st, i, t, wk.y_used, d.l, prm, wk)
-    # adaptation: in the air, after the warm-up, no outlier, thrust not near idle (touching down)
+    # adaptation: in the air, after the warm-up, no outlier, thrust not near idle (touching down), not
+    # at rest without thrust
     idle = thrust_valid(st, i, t, prm) and st.thrust[i] < prm[LAND_FRAC] * prm[GRAVITY] / st.W[i, 0]
     ok = (adapt and st.phase[i] == PHASE_AIR and st.since_start[i] >= prm[WARMUP] and not any_rej and not idle
-          and not lifted and not gap)
+          and not lifted and not gap and not st.rest[i])
     frow[F_ADAPTING] = _regress(st, i, 0.0 if (lifted or gap) else h, ok, d, lo, hi, prm, wk, orow)
     # the noise statistics take accepted positions; rejected ones too when many are (the noise
     # level itself has changed: a new sensor, a worse fix)

@@ -12,7 +12,6 @@ from pi_tools.bench import real
 pytestmark = pytest.mark.slow
 
 ESC_8HZ = "px4_real_flight_8hz__esc_status.ulg"  # EKF2's velocity lags its positions: parity is the floor
-FLIP_2018 = "px4_sitl_hop_then_flip__truth.ulg"  # arms and leaps within one 0.5 s interval
 
 
 @pytest.fixture(scope="module")
@@ -56,24 +55,20 @@ def test_hover_thrust_is_learned_from_priors_40_percent_off(rows):
     assert checked == 8  # two logs carry PX4's estimate, two links, two priors
 
 
-def test_ground_phases_leave_the_weights_alone_on_every_px4_log(rows):
+def test_ground_phases_leave_the_weights_alone_on_every_log(rows):
     for (log, link, est), r in rows.items():
-        if est == "flight" and log.endswith(".ulg"):
+        if est.startswith("flight"):
             assert r["ground_weight_change"], (log, link)
             assert all(g["dw_norm"] == 0.0 for g in r["ground_weight_change"]), (log, link, r["ground_weight_change"])
 
 
 def test_no_transient_at_lift_off_or_touchdown(rows):
+    checked = 0
     for (log, link, est), r in rows.items():
         if est != "flight":
             continue
         for key in ("max_err_liftoff_mps", "max_err_touchdown_mps"):
-            v = r[key]
-            if v is None:
-                continue
-            if (log, link, key) == (FLIP_2018, "2hz", "max_err_liftoff_mps"):
-                # 1.01 m/s: no estimator sees a leap inside one 0.5 s interval coming; better than both simple ones
-                simple = [rows[(log, link, e)][key] for e in ("fd", "kf_cv")]
-                assert v < min(simple) and v < 1.05, (v, simple)
-            else:
-                assert v < 1.0, (log, link, key, v)
+            if r[key] is not None:
+                assert r[key] < 1.0, (log, link, key, r[key])
+                checked += 1
+    assert checked == 16  # both on 3 logs, touchdown only on 2 that start airborne; 2 links each

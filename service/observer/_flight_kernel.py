@@ -78,7 +78,11 @@ N_PRM = 30
 N_CH = 7  # filtered channels: y_N, y_E, y_D, u_N, u_E, u_D, 1
 PHYS, CV = 0, 1  # the two models of each axis
 LLR_DEAD = 2.0  # a sample's likelihood ratio counts only past this much (two decent models differ by noise)
-ODDS_CAP = 20.0  # and they stay within +-this
+ODDS_CAP = 20.0  # and they stay under this
+# ... and over this: constant velocity never takes more than 98.9 % of an axis (an IMM's switching
+# probability), or the first manoeuvre after a long hover is missed for the samples the evidence
+# needs to climb back (tried -20, -5, -4.5, -4, -3 on both benchmarks: docs/observer.md sec. 4)
+ODDS_FLOOR = -4.5
 WEIGHT_POW = 2.0  # the log-odds relax to this times the log ratio of the models' velocity variances
 LEAD_ODDS = -4.0  # the physics model's log-odds when it starts on the ground (weight 2 %)
 V_PIN = 0.05  # m/s: how still a vehicle on the ground is taken to be
@@ -665,7 +669,7 @@ def _weigh(st, i, a, ll_phys, ll_cv, h, prm):
     kl = min(h / prm[SWITCH_S], 1.0)
     dl = ll_phys - ll_cv
     dl = np.sign(dl) * min(max(abs(dl) - LLR_DEAD, 0.0), prm[LLR_MAX])
-    L = min(max((1.0 - kl) * st.logodds[i, a] + kl * prior + dl, -ODDS_CAP), ODDS_CAP)
+    L = min(max((1.0 - kl) * st.logodds[i, a] + kl * prior + dl, ODDS_FLOOR), ODDS_CAP)
     if st.lead[i] and L <= LEAD_ODDS:
         # on the ground the physics model is wrong (the ground carries the weight): it restarts
         # from the constant-velocity track each sample, to be judged on its next prediction only

@@ -88,3 +88,15 @@ def test_the_first_sample_of_a_predicted_manoeuvre_keeps_the_models_acceleration
     dash = (t >= 24.0) & (t <= 27.0)
     assert flags[dash, L.F_REJECTED:L.F_REJECTED + 3].any()  # (the gate did call one an outlier)
     assert err[dash].max() < 0.6, err[dash].round(2)
+
+
+def test_constant_velocity_never_takes_a_whole_axis_in_the_air():
+    """A long quiet hover makes constant velocity the better model on every axis, but the physics
+    model keeps at least 1/(1 + e^4.5) = 1.1 % (ODDS_FLOOR): the first manoeuvre after the hover
+    must not wait for the evidence to climb back from nothing (docs/observer.md, section 4)."""
+    s = prepare(load_scenario("quiet_hover"), [0], CASE["noise-0.05"], 40.0)
+    out = FlightObserver().run(*s.events[0])[0]
+    air = out[:, L.O_PHASE] == L.PHASE_AIR
+    phys = out[air, L.O_PHYS:L.O_PHYS + 3]
+    assert phys.min() >= 1.0 / (1.0 + np.exp(4.5)) - 1e-12, phys.min()
+    assert np.median(phys[len(phys) // 2:], axis=0).max() < 0.1  # (and the hover is constant velocity's)

@@ -35,7 +35,7 @@ def test_five_public_logs_have_airborne_motion_and_are_scored(rows):
 
 def test_as_a_2hz_link_the_physics_pays_on_every_log(rows):
     ratios = {log: r["ratio_to_best_simple"] for log, r in _flight(rows, "2hz").items()}
-    assert max(ratios.values()) <= 0.85, ratios  # the aim is 0.8 (reached 0.32-0.81)
+    assert max(ratios.values()) <= 0.8, ratios  # the aim of issue 11 (reached: 0.32-0.78)
 
 
 def test_at_the_logs_own_rate_the_observer_is_at_parity_or_better(rows):

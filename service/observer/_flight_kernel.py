@@ -86,7 +86,7 @@ ODDS_FLOOR = -4.5
 WEIGHT_POW = 2.0  # the log-odds relax to this times the log ratio of the models' velocity variances
 LEAD_ODDS = -4.0  # the physics model's log-odds when it starts on the ground (weight 2 %)
 V_PIN = 0.05  # m/s: how still a vehicle on the ground is taken to be
-V_REST = 0.3  # m/s: slower than this, without thrust, the vehicle may be sitting on the ground (_rest)
+V_REST = 0.3  # m/s: slower than this, without thrust, the vehicle may be sitting on the ground
 NOISE_WARMUP = 25  # second differences before the noise estimate replaces its prior (and outliers are judged)
 V_LOST = 20.0  # m/s: the most velocity a lost track can have missed (two outliers further apart are bad positions)
 MAX_REJECT_S = 5.0  # a run of bad positions longer than this is believed (whatever it says)
@@ -131,7 +131,6 @@ FlightState = namedtuple("FlightState", [
     "z_ground",  # (N,) ground level (down), tracked on the ground
     "climb",  # (N,) consecutive samples of climb evidence
     "lead",  # (N,) bool: on the ground but the detector says airborne (the physics model runs alongside)
-    "rest",  # (N,) bool: in the air by every signal, no thrust known, and at rest (no adaptation: _rest)
 ])
 
 Work = namedtuple("Work", [
@@ -212,7 +211,7 @@ def state_views(f, b, g, N, n, borrow):
         pend_y=_take(f, o, F, (N, 3), borrow), pend_h=_take(f, o, F, (N, 3), borrow),
         out_rate=_take(f, o, F, (N,), borrow), W=_take(f, o, F, (N, 6), borrow), Pw=_take(f, o, F, (N, 6, 6), borrow),
         res_rms=_take(f, o, F, (N, 3), borrow), z_ground=_take(f, o, F, (N,), borrow),
-        climb=_take(g, o, G, (N,), borrow), lead=_take(b, o, B, (N,), borrow), rest=_take(b, o, B, (N,), borrow),
+        climb=_take(g, o, G, (N,), borrow), lead=_take(b, o, B, (N,), borrow),
     )
     return st, o
 
@@ -415,7 +414,6 @@ def _start(st, i, t, y, phase, lcoef, prm, wk):
     the velocity unknown. Weights, noise estimates and process-noise scales are kept (the vehicle
     and its sensors did not change)."""
     _restart_filters(st, i, t, y, lcoef, prm, wk)
-    st.rest[i] = False
     for a in range(3):
         for m in range(2):
             st.x[i, a, m, :] = 0.0
@@ -869,20 +867,19 @@ def _leap(st, i, v_leap):
 
 
 @njit(cache=True)
-def _rest(st, i, t, prm):
+def _at_rest_without_thrust(st, i, t, prm):
     """At rest without thrust: every axis's velocity under V_REST with no thrust on the link (an
     ArduPilot telemetry radio). Nothing then tells a hover from a vehicle that touched down and
     sits armed before anything says "landed" (no detector on the link; ArduPilot waits seconds
     before it disarms), and the ground holds against what the model predicts from the attitude:
     so no adaptation. A hover loses only what the biases would learn at rest (no thrust: the gain
     is not learned; the drags learn from motion). With thrust, the idle-thrust gate does this."""
-    st.rest[i] = False
     if st.phase[i] != PHASE_AIR or thrust_valid(st, i, t, prm):
-        return
+        return False
     for a in range(3):
         if abs(st.mu[i, a, PHYS] * st.x[i, a, PHYS, 1] + st.mu[i, a, CV] * st.x[i, a, CV, 1]) >= V_REST:
-            return
-    st.rest[i] = True
+            return False
+    return True
 
 
 # ----------------------------------------------------------------------------- 4. regression
@@ -1125,7 +1122,7 @@ def process_position(st, i, prow, in_rows, j0, j1, adapt, prm, d, lo, hi, wk, or
     any_rej = _measure(st, i, y, h, pinned, d.l, prm, wk, orow, frow, counts)
     st.since_start[i] += h
     lifted = _phase(st, i, landed, armed, t, h, z_prev, prm, counts)
-    _rest(st, i, t, prm)
+    rest = _at_rest_without_thrust(st, i, t, prm)
     if lifted or gap:
         # the filter bank restarts at rest: ground contact is not in its model, and over a gap
         # its inputs are not known; the track (the Kalman filters) goes on
@@ -1134,7 +1131,7 @@ def process_position(st, i, prow, in_rows, j0, j1, adapt, prm, d, lo, hi, wk, or
     # at rest without thrust
     idle = thrust_valid(st, i, t, prm) and st.thrust[i] < prm[LAND_FRAC] * prm[GRAVITY] / st.W[i, 0]
     ok = (adapt and st.phase[i] == PHASE_AIR and st.since_start[i] >= prm[WARMUP] and not any_rej and not idle
-          and not lifted and not gap and not st.rest[i])
+          and not lifted and not gap and not rest)
     frow[F_ADAPTING] = _regress(st, i, 0.0 if (lifted or gap) else h, ok, d, lo, hi, prm, wk, orow)
     # the noise statistics take accepted positions; rejected ones too when many are (the noise
     # level itself has changed: a new sensor, a worse fix)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pi_tools.bench.jsonsafe import json_safe
 from service.observer import layout as L
 from service.observer.baselines import (
     ConstantVelocityKF,
@@ -378,10 +379,4 @@ def format_table(rows: list[dict]) -> str:
 
 def json_rows(rows: list[dict]) -> list[dict]:
     """The --json form: the keys the issue names, plus the rest, with NaN as null."""
-    def clean(v):
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        if isinstance(v, dict):
-            return {str(k): clean(x) for k, x in v.items()}
-        return v
-    return [{k: clean(v) for k, v in r.items()} for r in rows]
+    return [json_safe(r) for r in rows]

@@ -59,6 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from pi_common.quaternion import body_z
+from pi_tools.bench.jsonsafe import json_safe
 from service.estimator import EstimateColumns, Estimator
 from service.observer.baselines import FiniteDifference, PaperQuadcopter, savgol_velocity
 from service.observer.cv_kf_offline import cv_kf_velocities
@@ -877,17 +878,7 @@ def _notes(r: dict) -> str:
 
 def json_rows(results: list[LogResult]) -> list[dict]:
     """Every row, NaN/inf as null."""
-    def clean(v):
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        if isinstance(v, (np.floating, np.integer)):
-            return clean(v.item())
-        if isinstance(v, dict):
-            return {str(k): clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        return v
-    return [clean(r) for res in results for r in res.rows]
+    return [json_safe(r) for res in results for r in res.rows]
 
 
 def cmd_real(args) -> int:

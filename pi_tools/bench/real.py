@@ -87,6 +87,9 @@ Q_GRID = tuple(_ACCURACY_Q_GRID) + (100.0, 300.0, 1000.0, 3000.0, 10000.0)  # m^
 R_FLOOR_M = 1e-4
 SIMPLE = ("fd", "kf_cv")
 PHASES = ("ground", "takeoff", "flight", "landing")
+REF_LAG_MAX_S = 0.15  # search range of the reference's delay behind its positions' derivative
+REF_LAG_STEP_S = 0.005
+REF_LAG_MIN_SPEED_MPS = 0.5  # an axis whose reference moves less than this (RMS) carries no timing
 GROUND, TAKEOFF, FLIGHT, LANDING = range(4)
 DEFAULT_LOGS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs"
 
@@ -718,6 +721,8 @@ def evaluate_log(path: str | Path, config: FlightConfig | None = None, links=("n
         return LogResult(path, [], windows, why, time.perf_counter() - c0, notes)
     if not np.isfinite(rp).all(axis=1).any():
         return LogResult(path, [], windows, "no reference velocity in the log", time.perf_counter() - c0, notes)
+    air_p = airborne_mask(tp, windows.flights) & ~jump_exclusion(tp, pp, rp, tp)[0]
+    ref_lag = reference_lag_s(tp, pp, rp, air_p)
     hover_from_log = log_hover_thrust(data.samples, tp, rp,
                                       phase_labels(tp, windows.flights) == FLIGHT, cfg.gravity)
     rows = []
@@ -776,9 +781,45 @@ def evaluate_log(path: str | Path, config: FlightConfig | None = None, links=("n
                                       else math.inf),
                    "excluded_samples": int(excluded.sum()), "position_jumps": n_jumps,
                    "truth_source": data.truth_source, "flights": _flights_json(windows),
+                   "reference_lag_s": ref_lag,
                    **extras.get(name, {})}
             rows.append(row)
     return LogResult(path, rows, windows, None if rows else "nothing estimated", time.perf_counter() - c0, notes)
+
+
+def reference_lag_s(t: np.ndarray, p: np.ndarray, ref: np.ndarray, sel: np.ndarray) -> list[float | None]:
+    """Per axis, how long the log's velocity lags the derivative of its own positions: the delay L
+    minimising the RMS of ref(t) - p'(t - L) over the selected samples, p' the central difference
+    placed at each interval's middle. An EKF's velocity is not its positions' derivative: a
+    reference that lags them scores a causal estimator that does not lag below one that does.
+    None on an axis that moves less than REF_LAG_MIN_SPEED_MPS (RMS) or whose best L is at the
+    edge of the search (+-REF_LAG_MAX_S)."""
+    out: list[float | None] = [None, None, None]
+    if len(t) < 4:
+        return out
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    good = sel[1:] & sel[:-1] & (dt > 0.0) & (dt <= 2.0 * med)
+    ok = sel & np.isfinite(ref).all(axis=1)
+    if good.sum() < 10 or ok.sum() < 10:
+        return out
+    tc = 0.5 * (t[1:] + t[:-1])[good]
+    cd = (np.diff(p, axis=0) / np.where(dt > 0.0, dt, 1.0)[:, None])[good]
+    lags = np.arange(-REF_LAG_MAX_S, REF_LAG_MAX_S + 0.5 * REF_LAG_STEP_S, REF_LAG_STEP_S)
+    tq = t[ok]
+    inside = (tq - lags.max() >= tc[0]) & (tq - lags.min() <= tc[-1])  # every delay sees the same samples
+    if inside.sum() < 10:
+        return out
+    tq = tq[inside]
+    for a in range(3):
+        r = ref[ok, a][inside]
+        if np.sqrt(np.mean(r ** 2)) < REF_LAG_MIN_SPEED_MPS:
+            continue
+        cost = [float(np.mean((np.interp(tq - L, tc, cd[:, a]) - r) ** 2)) for L in lags]
+        k = int(np.argmin(cost))
+        if 0 < k < len(lags) - 1:
+            out[a] = round(float(lags[k]), 3)
+    return out
 
 
 # --- many logs, output ------------------------------------------------------------------------------------
@@ -824,8 +865,12 @@ def format_table(results: list[LogResult]) -> str:
             fl = "; ".join(_flight_text(f) for f in r0["flights"])
             jumps = (f"; {r0['excluded_samples']} samples excluded after {r0['position_jumps']} position jumps"
                      if r0["position_jumps"] else "")
+            lag = r0.get("reference_lag_s") or [None] * 3
+            lag_text = ("; reference's delay behind its positions' derivative "
+                        + "/".join("-" if x is None else f"{1000 * x:+.0f}" for x in lag) + " ms (n/e/d)"
+                        if any(x is not None for x in lag) else "")
             lines.append(f"{res.path.name} [{link}, {r0['rate_hz']:.1f} Hz positions] "
-                         f"airborne {r0['airborne_s']:.1f} s ({r0['window_source']}: {fl}){jumps}")
+                         f"airborne {r0['airborne_s']:.1f} s ({r0['window_source']}: {fl}){jumps}{lag_text}")
             lines.append(head)
             for r in rows:
                 ph = r["rmse_by_phase"]

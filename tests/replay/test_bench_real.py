@@ -26,6 +26,7 @@ from pi_tools.bench.real import (
     ground_runs,
     jump_exclusion,
     phase_labels,
+    reference_lag_s,
     thin,
 )
 from service.observer.flight import WEIGHT_NAMES
@@ -142,6 +143,22 @@ def test_a_position_jump_the_velocity_does_not_explain_is_excluded():
     assert n == 0 and not ex.any()
 
 
+def test_reference_lag_finds_how_far_a_velocity_lags_its_positions():
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.08, 0.12, 600))  # about 10 Hz, uneven
+    w = np.array([0.7, 1.1, 0.0])  # rad/s per axis; the down axis does not move
+    p = np.stack([3.0 * np.sin(w[a] * t + a) for a in range(3)], axis=1)
+    lag = np.array([0.04, -0.02, 0.0])  # north lags, east leads
+    ref = np.stack([3.0 * w[a] * np.cos(w[a] * (t - lag[a]) + a) for a in range(3)], axis=1)
+    sel = np.ones(len(t), dtype=bool)
+    got = reference_lag_s(t, p, ref, sel)
+    assert got[0] == pytest.approx(0.04, abs=0.006) and got[1] == pytest.approx(-0.02, abs=0.006)
+    assert got[2] is None  # no motion, no timing
+    ref_far = np.stack([3.0 * w[a] * np.cos(w[a] * (t - 0.5) + a) for a in range(3)], axis=1)
+    assert reference_lag_s(t, p, ref_far, sel)[:2] == [None, None]  # past the search's edge: not a figure
+    assert reference_lag_s(t[:3], p[:3], ref[:3], sel[:3]) == [None, None, None]
+
+
 def test_thin_keeps_2hz_positions_10hz_attitude_and_every_landed_state():
     samples = []
     for k in range(500):  # 10 s at 50 Hz attitude, 10 Hz positions and thrust
@@ -168,7 +185,7 @@ def test_thin_keeps_2hz_positions_10hz_attitude_and_every_landed_state():
 SITL_HOP = "px4_sitl_hop__hover_thrust.ulg"
 KEYS = {"log", "link", "rate_hz", "estimator", "airborne_s", "rmse_mps", "rmse_n_mps", "rmse_e_mps", "rmse_d_mps",
         "rmse_by_phase", "ratio_to_best_simple", "max_err_mps", "max_err_liftoff_mps", "max_err_touchdown_mps",
-        "flights"}
+        "flights", "reference_lag_s"}
 FLIGHT_KEYS = {"weights_end", "hover_thrust_learned", "hover_thrust_px4", "hover_thrust_px4_source",
                "bias_ne", "wind_ne_px4", "ground_weight_change"}
 ESTIMATORS = ["flight", "flight_prior_0.3", "flight_prior_0.7", "fd", "kf_cv", "savgol", "paper"]

@@ -34,6 +34,9 @@ Definitions (also in docs/BENCHMARKS.md, "Real logs"):
   positions beyond what the mean reference velocity moved; e.g. a corrupt 513 m spike) are
   excluded from every score from ``JUMP_EXCLUDE_BEFORE_S`` before to ``JUMP_EXCLUDE_S`` after them,
   for every estimator alike (counted).
+- **Reference's delay** (``reference_lag_s``, per axis, the same on every row of a log): the delay
+  of the log's velocity behind the central difference of its own positions over the airborne
+  window, natively (``reference_lag_s()``; negative: it leads).
 - **Low-rate link** ``2hz``: positions thinned to ``LINK_POS_HZ`` (the first of each 0.5 s),
   attitude and thrust to ``LINK_ATT_HZ``, landed state and truth kept; the windows and phases are
   the native ones, scored at the thinned position times against the same reference.
@@ -790,8 +793,8 @@ def evaluate_log(path: str | Path, config: FlightConfig | None = None, links=("n
 def reference_lag_s(t: np.ndarray, p: np.ndarray, ref: np.ndarray, sel: np.ndarray) -> list[float | None]:
     """Per axis, how long the log's velocity lags the derivative of its own positions: the delay L
     minimising the RMS of ref(t) - p'(t - L) over the selected samples, p' the central difference
-    placed at each interval's middle. An EKF's velocity is not its positions' derivative: a
-    reference that lags them scores a causal estimator that does not lag below one that does.
+    placed at each interval's middle. An EKF's velocity is not its positions' derivative: against
+    a reference that lags them, an estimator without the lag scores worse than one that has it.
     None on an axis that moves less than REF_LAG_MIN_SPEED_MPS (RMS) or whose best L is at the
     edge of the search (+-REF_LAG_MAX_S)."""
     out: list[float | None] = [None, None, None]

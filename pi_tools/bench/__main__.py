@@ -63,7 +63,8 @@ def main(argv=None) -> int:
     sub = p.add_subparsers(dest="cmd", required=True, metavar="BENCH")
     a = sub.add_parser("accuracy", help="velocity RMSE of every estimator on the plant's scenarios")
     a.add_argument("--seeds", type=_count, default=5, help="seeds per scenario (default 5)")
-    a.add_argument("--scenarios", nargs="+", default=None, help="scenario names (default: all)")
+    a.add_argument("--scenarios", nargs="+", default=None, help="scenario names, or paths of scenario .toml files "
+                   "(default: every bundled one)")
     a.add_argument("--cases", nargs="+", default=None,
                    help="sensor cases: noise-0.02 noise-0.05 noise-0.2 gps-10hz dropout-5pct px4-10hz-ekf "
                    "ardupilot-2hz (default: all)")

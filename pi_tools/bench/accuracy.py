@@ -346,7 +346,7 @@ def run_all(scenarios=None, cases=None, seeds=5, duration_s=None, jobs: int = 2,
 
 def format_table(rows: list[dict]) -> str:
     """One table: RMSE per axis and overall, ratios, convergence, max |W|."""
-    head = (f"{'scenario':<15}{'case':<14}{'estimator':<11}{'rmse_n':>8}{'rmse_e':>8}{'rmse_d':>8}{'rmse':>8}"
+    head = (f"{'scenario':<14} {'case':<14}{'estimator':<11}{'rmse_n':>8}{'rmse_e':>8}{'rmse_d':>8}{'rmse':>8}"
             f"{'/kf_cv':>8}{'/oracle':>8}{'max_err':>8}{'conv_s':>8}{'max|W|':>9}  notes")
     lines = [head, "-" * len(head)]
     last = None
@@ -371,8 +371,8 @@ def format_table(rows: list[dict]) -> str:
             if r.get("converge_max_s") is not None:
                 notes[-1] += f", slowest seed settled at {r['converge_max_s']:.1f} s"
         note = "; ".join(notes)
-        lines.append(f"{r['scenario']:<15}{r['case']:<14}{r['estimator']:<11}{r['rmse_n_mps']:8.3f}{r['rmse_e_mps']:8.3f}"
-                     f"{r['rmse_d_mps']:8.3f}{r['rmse_mps']:8.3f}{r['ratio_to_kf_cv']:8.2f}{r['ratio_to_oracle']:8.2f}"
+        lines.append(f"{r['scenario']:<14} {r['case']:<14}{r['estimator']:<11}{r['rmse_n_mps']:8.3f}"
+                     f"{r['rmse_e_mps']:8.3f}{r['rmse_d_mps']:8.3f}{r['rmse_mps']:8.3f}{r['ratio_to_kf_cv']:8.2f}{r['ratio_to_oracle']:8.2f}"
                      f"{r['max_err_mps']:8.2f}{conv:>8}{wmax:>9}  {note}")
     return "\n".join(lines)
 

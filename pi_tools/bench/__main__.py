@@ -1,4 +1,4 @@
-"""``python -m pi_tools.bench {accuracy,speed,replay,latency,real}``: print benchmark figures
+"""``python -m pi_tools.bench {accuracy,speed,replay,latency,real,firmware}``: print benchmark figures
 (see docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
@@ -100,6 +100,18 @@ def main(argv=None) -> int:
                                                           "estimator), as the last line")
     real.add_argument("--native-only", action="store_true", help="skip the 2 Hz link")
     real.set_defaults(func=cmd_real)
+    from .firmware import cmd_firmware
+
+    fw = sub.add_parser("firmware", help="real PX4 SIH and ArduCopter SITL flights with the daemon on the companion "
+                                         "port: every estimator against the simulator's truth (needs root and "
+                                         "../shared/firmware)")
+    fw.add_argument("--quick", action="store_true", help="one flight of each firmware and a 2 Hz ArduCopter link "
+                                                         "(under 5 minutes) instead of the full grid")
+    fw.add_argument("--firmware", choices=("px4", "ardupilot"), help="fly one firmware only (default: both)")
+    fw.add_argument("--variations", nargs="+", metavar="NAME", help="fly these variations only (names as printed)")
+    fw.add_argument("--out", metavar="DIR", help="where the flights are kept (default build/firmware-flights/TIME)")
+    fw.add_argument("--json", action="store_true", help="print a JSON array, one object per flight, as the last line")
+    fw.set_defaults(func=cmd_firmware)
     args = p.parse_args(argv)
     return args.func(args)
 

@@ -3,9 +3,12 @@
 A sink: it keeps what arrived (a list append per write, off the latency path) and, every
 ``tick``, pairs the rows with the truth of their own clock epoch (``scoring.TruthMatcher``),
 steps the constant-velocity Kalman filter baseline replay uses (``KF_CV_Q``, r = the observer's
-position noise, restarted where the observer restarted) and adds squared errors to running
-sums: the RMSE of all rows with the same formula as ``scoring.rmse``, in bounded memory.
-Weights are kept every ``WEIGHT_EVERY_S`` of autopilot time (24 h at most) for the convergence time.
+position noise, restarted only where the data breaks: ``scoring.data_break`` on the estimates'
+times, the first one, the clock not moving forward (a reboot), a gap over ``BREAK_GAP_S``; never
+at the observer's own restarts; the estimates carry no position source, so a source change on a
+live link is not seen here) and adds squared errors to running sums: the RMSE of all rows with
+the same formula as ``scoring.rmse``, in bounded memory. Weights are kept every
+``WEIGHT_EVERY_S`` of autopilot time (24 h at most) for the convergence time.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 
 from .estimates import EstimateColumns, TruthColumns
 from .observer.baselines import ConstantVelocityKF
-from .scoring import TruthMatcher, converge_time_of
+from .scoring import TruthMatcher, converge_time_of, data_break
 from .sinks.base import SinkBase
 
 WEIGHT_EVERY_S = 0.5
@@ -86,8 +89,8 @@ class LiveScore(SinkBase):
                     self._match.add_truth(item.t_s[k], item.vel_ned[k], now)
                 continue
             for k in range(len(item)):
-                self._row(item.t_s[k], item.vel_ned[k], item.ref_vel_ned[k], item.meas_pos_ned[k],
-                          bool(item.restarted[k]), item.weights[k], now)
+                self._row(item.t_s[k], item.vel_ned[k], item.ref_vel_ned[k], item.meas_pos_ned[k], item.weights[k],
+                          now)
         self._score(self._match.release(now))
 
     def close(self) -> None:
@@ -95,7 +98,7 @@ class LiveScore(SinkBase):
         self._score(self._match.release(time.monotonic(), everything=True))
 
     # -- inside --
-    def _row(self, t, vel, ref, pos, restarted, W, now) -> None:
+    def _row(self, t, vel, ref, pos, W, now) -> None:
         self.estimates += 1
         ep = self._epochs
         if not ep or t < ep[-1][1] - self.back_s:
@@ -107,7 +110,7 @@ class LiveScore(SinkBase):
             self.longest_gap_s = gap if self.longest_gap_s is None else max(self.longest_gap_s, gap)
             self._run_t += max(gap, 0.0)
             ep[-1][1] = t
-        if self._kf is None or restarted or self._kf_t is None or t <= self._kf_t:
+        if self._kf is None or self._kf_t is None or data_break(self._kf_t, t):
             self._kf, dt = ConstantVelocityKF(self.q, self.r), 1.0  # as cv_kf_velocities: a fresh filter
         else:
             dt = t - self._kf_t

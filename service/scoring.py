@@ -1,14 +1,150 @@
-"""Scores of estimates against a reference or the truth, and weight convergence (pure)."""
+"""Scores of estimates against a reference or the truth, weight convergence, and where a
+baseline beside the observer restarts (pure).
+
+**Data breaks** (``data_breaks``): a baseline run beside the flight observer (the finite
+difference, the constant-velocity Kalman filter, Savitzky-Golay, the paper's observer, in
+``scripts/bench real``, ``pi-observer replay`` and the live run's report) restarts only where the
+data itself breaks, for reasons that do not depend on any estimator:
+
+- the first sample;
+- the autopilot clock not moving forward: a reboot (service/epochs.py: back by more than
+  ``reboot_back_s``; estimates hold no late packet, so any step back or repeat is a reboot or a
+  reset, and no filter steps a dt <= 0);
+- the position source changing, or its estimator's reset counter (ODOMETRY.reset_counter): a new
+  frame (``PositionTrack`` gives each estimate the label of the position it came from);
+- a gap over ``BREAK_GAP_S`` (10 s) without a position: no causal filter carries a track over it.
+
+Never where the observer restarts for its own reasons (its ``gap_s``: 1 s by default): on a 1 Hz
+link that is 40 % of the intervals, and a fresh baseline outputs exactly 0 there.
+"""
 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Hashable, Iterable
 from typing import Generic, TypeVar
 
 import numpy as np
+from numba import njit
 
+from .epochs import DUPLICATE, OUT_OF_ORDER, REBOOT, REBOOT_BACK_S, REBOOT_CONFIRM, STALE, classify
 from .estimates import EstimateColumns, TruthColumns
 from .studies.paper_studies import settle_time
+
+BREAK_GAP_S = 10.0  # s without a position after which every baseline restarts (a fixed bench constant)
+
+
+def data_breaks(t_s: np.ndarray, source: np.ndarray | None = None, gap_s: float = BREAK_GAP_S) -> np.ndarray:
+    """Where a baseline restarts, (K,) bool over a time-ordered stream of estimates (module
+    docstring): the first, wherever the clock does not move forward or jumps by more than
+    ``gap_s``, and wherever ``source`` (one label per estimate, optional) changes."""
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    out = np.zeros(len(t), dtype=bool)
+    if len(t) == 0:
+        return out
+    out[0] = True
+    dt = np.diff(t)
+    out[1:] |= ~(dt > 0.0) | (dt > gap_s)
+    if source is not None:
+        s = np.asarray(source).reshape(-1)
+        out[1:] |= s[1:] != s[:-1]
+    return out
+
+
+def data_break(last_t: float | None, t: float, last_source: Hashable = None, source: Hashable = None,
+               gap_s: float = BREAK_GAP_S) -> bool:
+    """``data_breaks`` for one estimate of a live stream, against the one before (None: none yet)."""
+    return last_t is None or not t > last_t or t - last_t > gap_s or source != last_source
+
+
+def clock_epochs(t_s: np.ndarray, back_s: float = REBOOT_BACK_S, confirm: int = REBOOT_CONFIRM) -> np.ndarray:
+    """The clock epoch (0 first) of every sample of a raw stream (positions, truth: late and stale
+    packets included) by service/epochs.py's reboot rule, as the Estimator applies it: the far-back
+    samples that confirm a reboot start the new epoch; a stale burst that confirms none is -1."""
+    verdict, ep = classify(np.asarray(t_s, dtype=float), back_s, confirm)
+    out = ep.copy()
+    for r in np.flatnonzero(verdict == REBOOT):
+        j = r - 1
+        while j >= 0 and verdict[j] in (STALE, DUPLICATE, OUT_OF_ORDER):
+            if verdict[j] == STALE:
+                out[j] = ep[r]
+            j -= 1
+    out[(verdict == STALE) & (out == ep)] = -1
+    return out
+
+
+@njit(cache=True)
+def _match(est_t, pos_t, out):
+    j = 0
+    P = pos_t.shape[0]
+    for k in range(est_t.shape[0]):
+        i = j
+        while i < P and pos_t[i] != est_t[k]:
+            i += 1
+        if i < P:
+            out[k] = i
+            j = i + 1
+        else:
+            out[k] = -1
+
+
+class PositionTrack:
+    """Every position fed to the Estimator, in feed order: its time and a label of its source and
+    reset counter, to tell each estimate which position (and frame) it came from."""
+
+    def __init__(self) -> None:
+        self._codes: dict[str, int] = {}
+        self._t: list[np.ndarray] = []
+        self._label: list[np.ndarray] = []
+
+    def _code(self, name: str) -> int:
+        return self._codes.setdefault(name, len(self._codes))
+
+    def add(self, t_s: float, source: str, reset_counter: int | None = None) -> None:
+        """One position (a PositionSample's fields)."""
+        self.add_columns(np.array([t_s], dtype=float), np.zeros(1, dtype=np.int64),
+                         np.array([-1 if reset_counter is None else reset_counter], dtype=np.int64), (source,))
+
+    def add_columns(self, t_s: np.ndarray, source: np.ndarray, reset: np.ndarray, names: Iterable[str]) -> None:
+        """A batch (SampleColumns.pos_t, pos_source indexing ``names``, pos_reset with -1: none)."""
+        if len(t_s) == 0:
+            return
+        codes = np.array([self._code(n) for n in names] or [0], dtype=np.int64)
+        self._t.append(np.asarray(t_s, dtype=float).copy())
+        self._label.append(codes[np.asarray(source, dtype=np.int64)] * 1024 + (np.asarray(reset, dtype=np.int64) + 1))
+
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        if len(self._t) > 1:
+            self._t, self._label = [np.concatenate(self._t)], [np.concatenate(self._label)]
+        if not self._t:
+            return np.zeros(0), np.zeros(0, dtype=np.int64)
+        return self._t[0], self._label[0]
+
+    def __len__(self) -> int:
+        return int(sum(len(t) for t in self._t))
+
+    def index_of(self, est_t: np.ndarray) -> np.ndarray:
+        """Per estimate (in output order), the index of the position it came from (-1: none):
+        the next position in feed order with the same time (skipped positions are passed over)."""
+        pos_t, _ = self._arrays()
+        out = np.empty(len(est_t), dtype=np.int64)
+        _match(np.ascontiguousarray(est_t, dtype=float), pos_t, out)
+        return out
+
+    def labels_at(self, est_t: np.ndarray) -> np.ndarray:
+        """Per estimate, the label of its position's source and reset counter (one without a
+        position keeps the label before it)."""
+        _, lab = self._arrays()
+        idx = self.index_of(est_t)
+        if not (idx >= 0).any():
+            return np.full(len(idx), -1, dtype=np.int64)
+        last = np.maximum.accumulate(np.where(idx >= 0, np.arange(len(idx)), -1))  # the latest matched estimate
+        return np.where(last >= 0, lab[idx[np.maximum(last, 0)]], -1)
+
+
+def baseline_breaks(t_s: np.ndarray, track: PositionTrack | None = None) -> np.ndarray:
+    """``data_breaks`` of estimates, with the source labels of ``track`` where it is known."""
+    return data_breaks(t_s, None if track is None or len(track) == 0 else track.labels_at(t_s))
 
 
 def truth_at(t_s: np.ndarray, truth_t: np.ndarray, truth_vel: np.ndarray, max_gap_s: float = 0.25) -> np.ndarray:

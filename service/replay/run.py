@@ -24,6 +24,7 @@ from ..epochs import epochs
 from ..estimates import EstimateColumns, TruthColumns
 from ..estimator import Estimator
 from ..samples import GroundTruth, PositionSample
+from ..scoring import PositionTrack, baseline_breaks
 from . import LogError, ReadStats
 
 LOG_SUFFIXES = (".tlog", ".ulg")
@@ -172,13 +173,15 @@ class Progress:
 
 
 def truth_matrix(t: np.ndarray, truth_t: np.ndarray, truth_vel: np.ndarray, back_s: float, max_gap_s: float):
-    """Truth velocity at estimate times (K, 3), never interpolating across a clock step back."""
-    from ..scoring import truth_at
+    """Truth velocity at estimate times (K, 3), never interpolating across a clock step back. The
+    estimates' reboots are confirmed already; the truth's by the Estimator's rule (scoring.clock_epochs:
+    a stale truth sample or two is not a reboot, and is left out)."""
+    from ..scoring import clock_epochs, truth_at
 
     out = np.full((len(t), 3), np.nan)
     if len(truth_t) < 2:
         return out
-    e_est, e_tru = epochs(t, back_s), epochs(truth_t, back_s)
+    e_est, e_tru = epochs(t, back_s), clock_epochs(truth_t, back_s)
     for e in np.unique(e_est):
         sel, tsel = e_est == e, e_tru == e
         if tsel.sum() >= 2:
@@ -202,6 +205,7 @@ class _Run:
         self.chunks: list[EstimateColumns] = []
         self._truth: list[tuple[np.ndarray, np.ndarray]] = []  # (t (K,), vel (K, 3)) chunks
         self.positions = 0
+        self.track = PositionTrack()  # every position fed, for the baseline's data breaks
         self.t_est = 0.0  # the policy and the observer
         self.t_observer = 0.0  # the observer alone
         self.pacer = Pacer(options.speed) if options.speed else None
@@ -218,6 +222,7 @@ class _Run:
         clock = time.perf_counter
         for cols in batches:
             self.positions += len(cols.pos_t)
+            self.track.add_columns(cols.pos_t, cols.pos_source, cols.pos_reset, cols.sources)
             if len(cols.truth_t):
                 self._truth.append((cols.truth_t, cols.truth_vel))
             c0 = clock()
@@ -242,6 +247,7 @@ class _Run:
                 ts = type(s)
                 if ts is PositionSample:
                     self.positions += 1
+                    self.track.add(s.t_s, s.source, s.reset_counter)
                     c0 = clock()
                     e = push(s)
                     if e is not None:
@@ -271,11 +277,13 @@ class _Run:
         return np.concatenate([t for t, _ in self._truth]), np.concatenate([v for _, v in self._truth])
 
     def kf_velocities(self, cols: EstimateColumns) -> np.ndarray:
-        """The constant-velocity baseline over the estimates' positions, restarted where the
-        observer restarted (as ConstantVelocityKF stepped per estimate), (K, 3)."""
+        """The constant-velocity baseline over the estimates' positions (the ones the observer
+        used), restarted only where the data breaks (scoring.data_breaks: never at the observer's
+        own restarts), (K, 3)."""
         from ..observer.cv_kf_offline import cv_kf_velocities
 
-        return cv_kf_velocities(cols.t_s, cols.meas_pos_ned, cols.restarted, KF_CV_Q, self.flight.position_noise_m)
+        return cv_kf_velocities(cols.t_s, cols.meas_pos_ned, baseline_breaks(cols.t_s, self.track), KF_CV_Q,
+                                self.flight.position_noise_m)
 
     def flush(self) -> None:
         c0 = time.perf_counter()

@@ -1,5 +1,6 @@
 """`pi-observer run` ends with replay's accuracy report: LiveScore's figures are replay's scoring
-of the same estimates (scoring.rmse, the constant-velocity KF baseline, converge_time)."""
+of the same estimates (scoring.rmse, the constant-velocity KF baseline restarted only where the data
+breaks, converge_time)."""
 
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ def test_live_score_equals_replay_scoring():
     truths = [g for b in boot_truths for g in b]
     rep = score.report()
     cols = EstimateColumns.concat(ests)
-    kf = cv_kf_velocities(cols.t_s, cols.meas_pos_ned, cols.restarted, KF_CV_Q, 0.05)
+    kf = cv_kf_velocities(cols.t_s, cols.meas_pos_ned, np.r_[True, np.diff(cols.t_s) < 0], KF_CV_Q, 0.05)  # boots
     tr = TruthColumns.concat(truths)
     truth = truth_matrix(cols.t_s, tr.t_s, tr.vel_ned, 1.0, 0.25)
     assert rep.rmse_vs_log_mps == pytest.approx(rmse(cols.vel_ned, cols.ref_vel_ned), rel=1e-9)
@@ -81,3 +82,30 @@ def test_live_score_without_truth_or_reference():
     rep = score.report()
     assert rep.rmse_vs_log_mps is None and rep.rmse_vs_truth_mps is None and rep.samples_used == 50
     assert "truth: none" in format_file(rep)
+
+
+def test_live_kf_runs_through_the_observer_s_restarts():
+    """A 1 Hz link: every gap over the observer's 1 s restarts it (restarted), not the baseline; a
+    reboot and a 12 s silence do (scoring.data_breaks)."""
+    rng = np.random.default_rng(5)
+    t = np.cumsum(rng.uniform(0.8, 1.6, 200))
+    t[120:] -= t[120] - 0.5  # a reboot
+    t[160:] += 12.0  # a silence longer than BREAK_GAP_S
+    restarted = np.r_[True, (np.diff(t) > 1.0) | (np.diff(t) <= 0.0)]
+    pos = np.stack([3.0 * np.sin(0.05 * t), 2.0 * t, 0.1 * t], axis=1)
+    ref = np.stack([0.15 * np.cos(0.05 * t), np.full(len(t), 2.0), np.full(len(t), 0.1)], axis=1)
+    score = LiveScore(position_noise_m=0.05)
+    ests = [_one(t[k], ref[k], pos[k], np.ones(6), ref[k], bool(restarted[k])) for k in range(len(t))]
+    for e in ests:
+        score.write(e, 0.0)
+    score.close()
+    cols = EstimateColumns.concat(ests)
+    breaks = np.isin(np.arange(len(t)), [0, 120, 160])
+    assert restarted.sum() > 40 and restarted[breaks].all()
+    fair = rmse(cv_kf_velocities(cols.t_s, cols.meas_pos_ned, breaks, KF_CV_Q, 0.05), ref)
+    coupled = rmse(cv_kf_velocities(cols.t_s, cols.meas_pos_ned, restarted, KF_CV_Q, 0.05), ref)
+    assert score.report().kf_cv_rmse_vs_log_mps == pytest.approx(fair, rel=1e-9)
+    assert coupled > 2 * fair  # what restarting with the observer gave
+    from service.scoring import data_breaks
+
+    assert (data_breaks(cols.t_s) == breaks).all()

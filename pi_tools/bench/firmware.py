@@ -125,7 +125,13 @@ def score_live(csv: Path, windows, flight_row: dict) -> dict:
     vel = np.column_stack([d["vn_mps"], d["ve_mps"], d["vd_mps"]])
     ref = np.column_stack([d["ref_vn_mps"], d["ref_ve_mps"], d["ref_vd_mps"]])
     true = np.column_stack([d["true_vn_mps"], d["true_ve_mps"], d["true_vd_mps"]])
-    air = real.airborne_mask(t, windows.flights) if windows is not None else np.ones(len(t), bool)
+    from service.epochs import epochs
+
+    boot = epochs(t, 1.0)  # the clock epoch of every estimate: a reboot starts a new one, as in the tlog
+    air = np.zeros(len(t), dtype=bool)
+    for b in np.unique(boot):
+        sel = boot == b
+        air[sel] = real.airborne_mask(t[sel], windows.flights, int(b)) if windows is not None else True
     err_ref = vel - ref
     err_true = vel - true
     ok_ref = air & np.isfinite(err_ref).all(axis=1)

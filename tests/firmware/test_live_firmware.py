@@ -18,10 +18,9 @@ import sys
 
 import numpy as np
 import pytest
+from firmware_helpers import firmware_processes, flown
 
 from pi_tools.firmware.session import SessionSpec
-
-from .conftest import firmware_processes, flown
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 

@@ -1,7 +1,8 @@
-"""Real firmware (PX4 SIH, ArduCopter SITL from ../shared/firmware) for the tests: absent, or not root,
-the tests skip with the reason; CI (PI_OBSERVER_REQUIRE_SHARED=1, which always has both and runs as
-root) turns that into a failure. Each flight runs once per module (``flown``) and every test of the
-module asserts on it."""
+"""Shared helpers of the firmware tests (imported by them). The real firmware (PX4 SIH, ArduCopter
+SITL from ../shared/firmware) absent, or not root: the tests skip with the reason; CI
+(PI_OBSERVER_REQUIRE_SHARED=1: it always has both and runs as root) turns that into a failure.
+A module flies each of its flights once (``flown``, from a module-scoped fixture) and every test
+of the module asserts on it."""
 
 from __future__ import annotations
 

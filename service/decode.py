@@ -2,11 +2,13 @@
 
 Each message the service reads has ONE rule function below (compiled): it takes a record of that
 message (service/wire.py: the payload in wire order) and applies the message's rules (finite
-values, unit quaternion, thrust in 0..1, unit scaling, ODOMETRY frames, a body-frame velocity
-rotated to NED). ``decode_frames`` runs them over a batch of frames in arrival order with the
+values, unit quaternion, PX4's thrust in 0..1 and ArduPilot's read as the collective, unit
+scaling, ODOMETRY frames, a body-frame velocity rotated to NED, SIM_STATE's degE7 positions). ``decode_frames`` runs them over a batch of frames in arrival order with the
 rules that span messages, in one compiled pass (``_decode``): K = 1 for the live link
 (``MavlinkDecoder.decode``: one pymavlink message), K = a chunk of a log in replay, and MAVSDK's
-values as records of the same messages. The rules that span messages:
+values as records of the same messages. Each frame may carry its arrival time (``arrival_s``: the
+receiver's clock live, the recorder's stamp in a tlog; NaN where unknown). The rules that span
+messages:
 
 - the vehicle: the configured system id, or the first autopilot heartbeat (one place: the live
   source asks ``accepted`` instead of filtering again);
@@ -20,6 +22,14 @@ values as records of the same messages. The rules that span messages:
   used messages (``time_s``: the time of ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
   GLOBAL_POSITION_INT, ATTITUDE_TARGET, whatever their rule says, or of an ODOMETRY sample);
   before any, the state is held, not emitted. Each carries the latest value of the other.
+- the autopilot (HEARTBEAT ``autopilot``): ArduPilot's ATTITUDE_TARGET.thrust is the throttle
+  before angle boost, read as the motors' collective (``ardupilot_collective``); PX4's is already
+  the collective;
+- truth without a time (SIM_STATE, SIMSTATE; HIL_STATE_QUATERNION with ``time_usec`` 0, as PX4
+  1.15 sends it) is timed by its arrival, mapped onto the autopilot clock through the timed
+  frames of the vehicle (``_clock_map``, ``_arrival_time``: the latest timed frame and the
+  measured rate of the autopilot clock against the arrival clock, the simulator may run N x
+  faster than the wall clock); without an arrival time, the latest autopilot time.
 
 Everything ignored is counted by reason (``ignored``, in order of first occurrence). No I/O.
 """
@@ -28,6 +38,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
@@ -39,6 +50,7 @@ from .sample_columns import KIND_ATTITUDE, KIND_THRUST, SampleColumns
 from .samples import AttitudeSample, GroundTruth, LandedState, PositionSample, Sample, ThrustSample
 from .wire import ID_NAMES, SPECS, USED_MESSAGE_IDS, record_from_message
 
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_INVALID = 8
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_FRD = 12
@@ -56,13 +68,26 @@ WHY = {1: "before the first autopilot heartbeat", 2: "other system", 3: "{a} (po
        6: "ODOMETRY: non-finite position", 7: "GLOBAL_POSITION_INT: no fix (0, 0)", 8: "ATTITUDE: non-finite",
        9: "ATTITUDE_QUATERNION: not a unit quaternion", 10: "ATTITUDE_TARGET: thrust outside 0..1",
        11: "EXTENDED_SYS_STATE: unknown landed_state {v}",
-       12: "SIMSTATE: before the first timed message / position origin"}
+       12: "SIMSTATE: before the first timed message / position origin",
+       13: "ATTITUDE_TARGET: non-finite thrust", 14: "SIM_STATE: non-finite velocity",
+       15: "SIM_STATE: before the first timed message",
+       16: "HIL_STATE_QUATERNION: no time (time_usec 0) before the first timed message"}
 (W_BEFORE, W_OTHER, W_NOT_TAKEN, W_LOCAL, W_ODO_FRAME, W_ODO, W_NOFIX, W_ATT, W_ATTQ, W_THRUST, W_LANDED,
- W_SIM) = range(1, 13)
+ W_SIM, W_THRUST_NAN, W_SIM_STATE, W_SIM_STATE_EARLY, W_HIL_EARLY) = range(1, 17)
 
 # --- the decoder's state (one float64 vector) and its output rows ---------------------------------
 S_TARGET, S_SOURCE, S_AUTO, S_HAS_ORIGIN, S_ORIGIN, S_TIME, S_LANDED, S_ARMED = 0, 1, 2, 3, 4, 7, 8, 9
-N_STATE = 10
+S_AUTOPILOT = 10  # the vehicle's HEARTBEAT autopilot (MAV_AUTOPILOT), -1 before one
+# the arrival -> autopilot clock map: the map point (arrival, autopilot time), the two anchors the
+# clock rate is measured between (older, newer) and the rate (autopilot s per arrival s)
+S_MAP_ARR, S_MAP_AP, S_ANC_ARR, S_ANC_AP, S_NEW_ARR, S_NEW_AP, S_RATIO = 11, 12, 13, 14, 15, 16, 17
+S_STEP = 18  # the mean autopilot-time step between consecutive timed frames (NaN before two)
+N_STATE = 19
+MAP_BACK_S = 1.0  # a timed frame this far behind the map: the autopilot rebooted, the map starts over
+RATE_WINDOW_S = 4.0  # arrival seconds between the anchors of the clock rate (measured over 4-8 s)
+RATE_MIN_S = 0.2  # the shortest baseline the rate is measured over (before it: 1.0)
+STEP_GAIN = 0.05  # of the running mean of the timed frames' steps
+STEPS_AHEAD = 2.0  # an untimed frame is mapped at most this many mean steps past the latest timed one
 NO_SOURCE = len(POSITION_PRIORITY)
 # position rows: seq, t, x, y, z (lat, lon, alt when GEO), reference velocity (3), source, reset, GEO
 P_SEQ, P_T, P_XYZ, P_REF, P_SRC, P_RESET, P_GEO, P_COLS = 0, 1, 2, 5, 8, 9, 10, 11
@@ -185,10 +210,34 @@ def attitude_quaternion(r, out) -> int:
 
 
 @njit(cache=True)
-def attitude_target(r, out) -> int:
-    """The collective thrust setpoint, normalised 0..1."""
-    th = np.float64(r["thrust"])
-    if not (math.isfinite(th) and 0.0 <= th <= 1.0):
+def ardupilot_collective(th: float, w: float, x: float, y: float, z: float) -> float:
+    """ArduCopter's ATTITUDE_TARGET.thrust (the throttle the position controller asks for, before
+    angle boost: ``get_throttle_in()``, negative on the ground) as the motors' collective 0..1:
+    clipped below at 0, times AC_AttitudeControl_Multi's angle boost clamp(10 c, 0, 1) /
+    clamp(c, 0.1, 1) with c the cosine of the tilt (here of the message's target attitude q; the
+    firmware takes the body's, which tracks it), held to 0..1 as AP_Motors holds its throttle.
+    A q that is not a finite, roughly unit quaternion gives no boost."""
+    th = th if th > 0.0 else 0.0  # -5.96e-08 and -0.0 on the ground, down to -0.17 at a touchdown
+    n2 = w * w + x * x + y * y + z * z
+    c = 1.0
+    if math.isfinite(n2) and 0.25 < n2 < 4.0:
+        c = (w * w + z * z - x * x - y * y) / n2  # NED z of the body z axis: cos(roll) cos(pitch)
+    inverted = min(max(10.0 * c, 0.0), 1.0)
+    out = th * inverted / min(max(c, 0.1), 1.0)
+    return min(out, 1.0)
+
+
+@njit(cache=True)
+def attitude_target(r, out, ardupilot: bool) -> int:
+    """The collective thrust, normalised 0..1: PX4's ``thrust`` as it is (out of 0..1 rejected),
+    ArduPilot's through ``ardupilot_collective`` (only a non-finite value rejected)."""
+    th: float = np.float64(r["thrust"])
+    if ardupilot:
+        if not math.isfinite(th):
+            return W_THRUST_NAN
+        q = r["q"]
+        th = ardupilot_collective(th, np.float64(q[0]), np.float64(q[1]), np.float64(q[2]), np.float64(q[3]))
+    elif not (math.isfinite(th) and 0.0 <= th <= 1.0):
         return W_THRUST
     out[I_VAL], out[I_VAL + 1], out[I_VAL + 2], out[I_VAL + 3] = th, 0.0, 0.0, 0.0
     return 0
@@ -205,12 +254,81 @@ def hil_state_quaternion(r, out, has_origin: bool) -> None:
 
 
 @njit(cache=True)
+def sim_state(r, out, has_origin: bool) -> int:
+    """ArduPilot's simulator truth (common SIM_STATE, 108): velocity vn, ve, vd (m/s); the position
+    where there is an origin, from lat_int/lon_int (degE7, MAVLink 2 extensions), else lat/lon
+    (float: degrees by the message's definition, degE7 as ArduCopter 4.5 fills them), alt (m).
+    Returns why it gave nothing (0: taken)."""
+    vn, ve, vd = np.float64(r["vn"]), np.float64(r["ve"]), np.float64(r["vd"])
+    if not _finite3(vn, ve, vd):
+        return W_SIM_STATE
+    out[T_VEL], out[T_VEL + 1], out[T_VEL + 2] = vn, ve, vd
+    if r["lat_int"] != 0 or r["lon_int"] != 0:
+        lat, lon = r["lat_int"] * 1e-7, r["lon_int"] * 1e-7
+    else:
+        lat, lon = np.float64(r["lat"]), np.float64(r["lon"])
+        if abs(lat) > 90.0 or abs(lon) > 180.0:
+            lat, lon = lat * 1e-7, lon * 1e-7
+    alt = np.float64(r["alt"])
+    fix = has_origin and (lat != 0 or lon != 0) and _finite3(lat, lon, alt)
+    out[T_GEO] = lat if fix else np.nan
+    out[T_GEO + 1] = lon if fix else np.nan
+    out[T_GEO + 2] = alt if fix else np.nan
+    return 0
+
+
+@njit(cache=True)
 def simstate(r, out) -> None:
     """ArduPilot's simulator position (lat/lng, no time, no altitude): truth for scoring."""
     out[M_GEO], out[M_GEO + 1] = r["lat"] * 1e-7, r["lng"] * 1e-7
 
 
 # --- the rules across messages, over a batch of frames ----------------------------------------------
+@njit(cache=True)
+def _clock_map(st, t: float, a: float) -> None:
+    """A timed frame of the vehicle (autopilot time ``t``, arrival ``a``) becomes the point of the
+    arrival -> autopilot clock map (the latest timed frame: truth sent beside it shares its
+    delays); the rate is the autopilot time over the arrival time elapsed between two anchors
+    RATE_WINDOW_S apart (a simulator's speed factor, which a loaded machine does not hold); the
+    mean step of the timed frames' times bounds how far an untimed one is put past the latest.
+    The autopilot clock stepping back (a reboot), or the arrival clock, starts the map over (the
+    rate is kept). Keeping a less delayed point for a while instead was measured and is worse (a
+    rate that changes makes its extrapolation wrong: docs/observer.md section 8)."""
+    if math.isnan(a) or math.isnan(t):
+        return
+    step = t - st[S_MAP_AP]
+    if 0.0 < step < 1.0:
+        st[S_STEP] = step if math.isnan(st[S_STEP]) else st[S_STEP] + STEP_GAIN * (step - st[S_STEP])
+    if math.isnan(st[S_MAP_AP]) or t < st[S_MAP_AP] - MAP_BACK_S or a < st[S_MAP_ARR]:
+        st[S_MAP_ARR], st[S_MAP_AP] = a, t
+        st[S_ANC_ARR], st[S_ANC_AP], st[S_NEW_ARR], st[S_NEW_AP] = a, t, a, t
+        return
+    if a - st[S_NEW_ARR] >= RATE_WINDOW_S:
+        st[S_ANC_ARR], st[S_ANC_AP] = st[S_NEW_ARR], st[S_NEW_AP]
+        st[S_NEW_ARR], st[S_NEW_AP] = a, t
+    base = a - st[S_ANC_ARR]
+    if base >= RATE_MIN_S:
+        r = (t - st[S_ANC_AP]) / base
+        if r > 0.0 and math.isfinite(r):
+            st[S_RATIO] = r
+    st[S_MAP_ARR], st[S_MAP_AP] = a, t
+
+
+@njit(cache=True)
+def _arrival_time(st, a: float) -> float:
+    """The autopilot time of an untimed frame that arrived at ``a``: the clock map's (the latest
+    timed frame's time plus the arrival time since, at the clock rate, but at most STEPS_AHEAD mean
+    steps of the timed frames: a wait that was the link's or the receiver's, a TCP chunk held back,
+    is no autopilot time), else (no arrival time, or no timed frame with one yet) the latest
+    autopilot time; NaN before any."""
+    if not math.isnan(a) and not math.isnan(st[S_MAP_AP]):
+        ahead = st[S_RATIO] * (a - st[S_MAP_ARR])
+        if not math.isnan(st[S_STEP]) and ahead > STEPS_AHEAD * st[S_STEP]:
+            ahead = STEPS_AHEAD * st[S_STEP]
+        return st[S_MAP_AP] + ahead
+    return st[S_TIME]
+
+
 @njit(cache=True)
 def _vehicle(st, m: int, s: int, r0, k: int) -> int:
     """Why a frame is not the vehicle's (0: it is): the configured system id, else the first
@@ -261,7 +379,7 @@ def _position(st, m: int, j: int, k: int, t_over: float, r32, r33, r331, why, va
 
 
 @njit(cache=True)
-def _input(m: int, j: int, k: int, t_over: float, r30, r31, r83, why, I, n) -> float:
+def _input(st, m: int, j: int, k: int, t_over: float, r30, r31, r83, why, I, n) -> float:
     """ATTITUDE, ATTITUDE_QUATERNION or ATTITUDE_TARGET; returns the time it gives the clock."""
     out = I[n[1]]
     if m == 30:
@@ -269,7 +387,8 @@ def _input(m: int, j: int, k: int, t_over: float, r30, r31, r83, why, I, n) -> f
     elif m == 31:
         t, w, kind = r31[k]["time_boot_ms"] * 1e-3, attitude_quaternion(r31[k], out), KIND_ATTITUDE
     else:
-        t, w, kind = r83[k]["time_boot_ms"] * 1e-3, attitude_target(r83[k], out), KIND_THRUST
+        ardupilot = st[S_AUTOPILOT] == MAV_AUTOPILOT_ARDUPILOTMEGA
+        t, w, kind = r83[k]["time_boot_ms"] * 1e-3, attitude_target(r83[k], out, ardupilot), KIND_THRUST
     if not math.isnan(t_over):
         t = t_over
     if w:
@@ -289,6 +408,7 @@ def _landed(st, m: int, j: int, k: int, r0, r245, why, val, L, n) -> None:
         if not vehicle:  # a camera, gimbal or companion of the vehicle
             return
         st[S_ARMED] = armed
+        st[S_AUTOPILOT] = r0[k]["autopilot"]
     else:
         landed, w = extended_sys_state(r245[k])
         if w:
@@ -302,11 +422,12 @@ def _landed(st, m: int, j: int, k: int, r0, r245, why, val, L, n) -> None:
 
 
 @njit(cache=True)
-def _decode(msgid, sysid, row, t_over, r0, r30, r31, r32, r33, r83, r115, r164, r242, r245, r331, st, why, val,
-            accepted, P, I, L, T, M):
+def _decode(msgid, sysid, row, t_over, arrival, r0, r30, r31, r32, r33, r83, r108, r115, r164, r242, r245, r331, st,
+            why, val, accepted, P, I, L, T, M):
     """Frames in arrival order -> rows of P (positions), I (inputs), L (land detector), T (truth),
     M (SIMSTATE); why/val: the reason a frame gave nothing. Returns the rows written per kind.
-    msgid -1: a frame of the vehicle without a used record (counted in ``seen`` only)."""
+    msgid -1: a frame of the vehicle without a used record (counted in ``seen`` only); t_over:
+    times the source gives (NaN: the message's), arrival: arrival times (NaN: unknown)."""
     n = np.zeros(5, np.int64)
     for j in range(msgid.shape[0]):
         m, k = msgid[j], row[j]
@@ -320,34 +441,47 @@ def _decode(msgid, sysid, row, t_over, r0, r30, r31, r32, r33, r83, r115, r164, 
         if m == 32 or m == 331 or m == 33:
             t = _position(st, m, j, k, t_over[j], r32, r33, r331, why, val, P, n)
         elif m == 30 or m == 31 or m == 83:
-            t = _input(m, j, k, t_over[j], r30, r31, r83, why, I, n)
+            t = _input(st, m, j, k, t_over[j], r30, r31, r83, why, I, n)
         elif m == 0 or m == 245:
             _landed(st, m, j, k, r0, r245, why, val, L, n)
         elif m == 242:
             fix, lat, lon, alt = home_position(r242[k])
             if fix and st[S_HAS_ORIGIN] == 0:
                 st[S_HAS_ORIGIN], st[S_ORIGIN], st[S_ORIGIN + 1], st[S_ORIGIN + 2] = 1.0, lat, lon, alt
-        elif m == 115:
+        elif m == 115 or m == 108:
+            tt = t_over[j]
+            if math.isnan(tt) and m == 115 and r115[k]["time_usec"] != 0:
+                tt = r115[k]["time_usec"] * 1e-6
+            if math.isnan(tt):
+                tt = _arrival_time(st, arrival[j])
             out = T[n[3]]
-            hil_state_quaternion(r115[k], out, st[S_HAS_ORIGIN] > 0)
-            out[T_SEQ], out[T_T] = j, r115[k]["time_usec"] * 1e-6 if math.isnan(t_over[j]) else t_over[j]
-            n[3] += 1
+            if math.isnan(tt):
+                why[j] = W_HIL_EARLY if m == 115 else W_SIM_STATE_EARLY
+            elif m == 115:
+                hil_state_quaternion(r115[k], out, st[S_HAS_ORIGIN] > 0)
+            else:
+                why[j] = sim_state(r108[k], out, st[S_HAS_ORIGIN] > 0)
+            if not why[j]:
+                out[T_SEQ], out[T_T] = j, tt
+                n[3] += 1
         elif m == 164:
-            if math.isnan(st[S_TIME]) or st[S_HAS_ORIGIN] == 0:
+            ts = _arrival_time(st, arrival[j])
+            if math.isnan(ts) or st[S_HAS_ORIGIN] == 0:
                 why[j] = W_SIM
             else:
                 out = M[n[4]]
                 simstate(r164[k], out)
-                out[M_SEQ], out[M_T] = j, st[S_TIME]
+                out[M_SEQ], out[M_T] = j, ts
                 n[4] += 1
         if not math.isnan(t):
             st[S_TIME] = t
+            _clock_map(st, t, arrival[j])
     return n
 
 
 # --- the decoder ----------------------------------------------------------------------------------
 _EMPTY_RECORDS = {i: np.zeros(0, SPECS[i].dtype) for i in sorted(ID_NAMES)}
-_REC_ORDER = (0, 30, 31, 32, 33, 83, 115, 164, 242, 245, 331)
+_REC_ORDER = (0, 30, 31, 32, 33, 83, 108, 115, 164, 242, 245, 331)
 assert set(_REC_ORDER) == set(ID_NAMES)
 _TRI = {None: -1.0, False: 0.0, True: 1.0}
 _FROM_TRI = {-1: None, 0: False, 1: True}
@@ -356,26 +490,31 @@ _FROM_TRI = {-1: None, 0: False, 1: True}
 class FrameBatch:
     """Frames of one stream in arrival order: message ids (-1: no used record), senders, and each
     frame's row in the records of its id (service.wire.SPECS dtypes); ``t_s``: times given by
-    the source instead of the messages' own (NaN: the message's)."""
+    the source instead of the messages' own (NaN: the message's); ``arrival_s``: when each frame
+    arrived, on any clock that does not step (the receiver's, a tlog's recorder stamps; NaN:
+    unknown), which times the truth that has no time of its own."""
 
-    __slots__ = ("msgid", "records", "row", "sysid", "t_s")
+    __slots__ = ("arrival_s", "msgid", "records", "row", "sysid", "t_s")
 
     def __init__(self, msgid: np.ndarray, sysid: np.ndarray, row: np.ndarray, records: dict[int, np.ndarray],
-                 t_s: np.ndarray | None = None):
+                 t_s: np.ndarray | None = None, arrival_s: np.ndarray | None = None):
         self.msgid = np.ascontiguousarray(msgid, dtype=np.int64)
         self.sysid = np.ascontiguousarray(sysid, dtype=np.int64)
         self.row = np.ascontiguousarray(row, dtype=np.int64)
         self.records = records
-        self.t_s = np.full(len(self.msgid), np.nan) if t_s is None else np.ascontiguousarray(t_s, dtype=float)
+        n = len(self.msgid)
+        self.t_s = np.full(n, np.nan) if t_s is None else np.ascontiguousarray(t_s, dtype=float)
+        self.arrival_s = np.full(n, np.nan) if arrival_s is None else np.ascontiguousarray(arrival_s, dtype=float)
 
     @classmethod
-    def of(cls, sysid: int, name: str, fields: dict, t_s: float = np.nan) -> FrameBatch:
+    def of(cls, sysid: int, name: str, fields: dict, t_s: float = np.nan, arrival_s: float = np.nan) -> FrameBatch:
         """One message given by its field values (MAVSDK's, a JSON body; missing fields are 0)."""
         msgid = USED_MESSAGE_IDS[name]
         rec = np.zeros(1, SPECS[msgid].dtype)
         for k, v in fields.items():
             rec[k] = v
-        return cls(np.array([msgid]), np.array([sysid]), np.zeros(1), {msgid: rec}, np.array([t_s]))
+        return cls(np.array([msgid]), np.array([sysid]), np.zeros(1), {msgid: rec}, np.array([t_s]),
+                   np.array([arrival_s]))
 
     def __len__(self) -> int:
         return len(self.msgid)
@@ -389,13 +528,16 @@ class MavlinkDecoder:
         if position_source not in ("auto",) + POSITION_PRIORITY:
             raise ValueError(f"position_source: expected auto or one of {POSITION_PRIORITY}, got {position_source!r}")
         self._st = np.zeros(N_STATE)
-        self._st[[S_TARGET, S_TIME, S_LANDED, S_ARMED]] = -1.0, np.nan, -1.0, -1.0
+        self._st[[S_TARGET, S_TIME, S_LANDED, S_ARMED, S_AUTOPILOT]] = -1.0, np.nan, -1.0, -1.0, -1.0
+        self._st[[S_MAP_ARR, S_MAP_AP, S_ANC_ARR, S_ANC_AP, S_NEW_ARR, S_NEW_AP, S_STEP]] = np.nan
+        self._st[S_RATIO] = 1.0
         self._st[S_AUTO] = position_source == "auto"
         self._st[S_SOURCE] = NO_SOURCE if position_source == "auto" else POSITION_PRIORITY.index(position_source)
         self.target_system = target_system
         self.ignored: Counter[str] = Counter()
         self.seen: Counter[str] = Counter()
         self.other_systems: Counter[int] = Counter()
+        self.truth_from: Counter[str] = Counter()  # truth samples by the message that gave them
         self.accepted = False  # the last message decode() took came from the vehicle
         self._scratch = _scratch(1)
         if not _LOADED:  # load (or compile) the kernel now, not at the first message
@@ -419,21 +561,30 @@ class MavlinkDecoder:
                       doc="The vehicle's latest autopilot time (stamps the untimed messages).")
     landed = property(lambda self: _FROM_TRI[int(self._st[S_LANDED])])
     armed = property(lambda self: _FROM_TRI[int(self._st[S_ARMED])])
+    autopilot = property(lambda self: None if self._st[S_AUTOPILOT] < 0 else int(self._st[S_AUTOPILOT]),
+                         doc="The vehicle's MAV_AUTOPILOT (HEARTBEAT), None before its first heartbeat.")
+    clock_rate = property(lambda self: float(self._st[S_RATIO]),
+                          doc="Autopilot seconds per arrival second (1.0 until measured; a simulator's speed).")
 
-    def decode(self, msg) -> Sample | None:
-        """The sample in one pymavlink message, or None (counted in ``ignored``)."""
-        fb = self._one(msg)
+    @property
+    def truth_source(self) -> str | None:
+        """The message(s) the truth samples came from, most first ("SIM_STATE"), None before any."""
+        return " + ".join(name for name, _ in self.truth_from.most_common()) or None
+
+    def decode(self, msg, arrival_s: float = np.nan) -> Sample | None:
+        """The sample in one pymavlink message (arrived at ``arrival_s``), or None (counted in ``ignored``)."""
+        fb = self._one(msg, arrival_s)
         if fb is None:
             return None
         rows = self._run(fb, self._scratch)
         return next((_sample(kind, r[0], self.origin) for kind, r in zip(_KINDS, rows) if len(r)), None)
 
-    def decode_message(self, msg) -> SampleColumns:
+    def decode_message(self, msg, arrival_s: float = np.nan) -> SampleColumns:
         """One pymavlink message as columns (K = 1; SIMSTATE rows included)."""
-        fb = self._one(msg)
+        fb = self._one(msg, arrival_s)
         return SampleColumns() if fb is None else self._columns(*self._run(fb, self._scratch))
 
-    def _one(self, msg) -> FrameBatch | None:
+    def _one(self, msg, arrival_s: float = np.nan) -> FrameBatch | None:
         name = msg.get_type()
         if name == "BAD_DATA":
             self.ignored["bad data"] += 1
@@ -442,6 +593,7 @@ class MavlinkDecoder:
         rec = record_from_message(msg)
         fb = FrameBatch.__new__(FrameBatch)  # one message: its arrays are made right here
         fb.sysid, fb.row, fb.t_s = np.array([msg.get_srcSystem()], np.int64), _ZERO, _NAN
+        fb.arrival_s = np.array([arrival_s], float)
         if rec is None:  # not a used message: only the vehicle check and ``seen``
             fb.msgid, fb.records = _MINUS_ONE, {}
             self._run(fb, self._scratch)
@@ -460,10 +612,15 @@ class MavlinkDecoder:
         why, val, accepted, out = scratch
         recs = [fb.records.get(i, _EMPTY_RECORDS[i]) for i in _REC_ORDER]
         # mypy cannot count the items of a list unpacked before further positional arguments
-        n = _decode(fb.msgid, fb.sysid, fb.row, fb.t_s, *recs, self._st, why, val, accepted, *out)  # type: ignore[call-arg]
+        n = _decode(fb.msgid, fb.sysid, fb.row, fb.t_s, fb.arrival_s, *recs, self._st, why, val,  # type: ignore[call-arg]
+                    accepted, *out)
         self.accepted = bool(accepted[-1]) if len(fb) else False
         self._count(fb, why, val, accepted)
-        return [o[:c] for o, c in zip(out, n.tolist())]
+        rows = [o[:c] for o, c in zip(out, n.tolist())]
+        if len(rows[3]):
+            for (m, _), c in _first_counts(fb.msgid[rows[3][:, T_SEQ].astype(np.int64)]):
+                self.truth_from[ID_NAMES[m]] += c
+        return rows
 
     def _count(self, fb: FrameBatch, why: np.ndarray, val: np.ndarray, accepted: np.ndarray) -> None:
         """``seen`` by message, ``ignored`` by reason and ``other_systems``, in order of first occurrence."""
@@ -561,8 +718,9 @@ def to_ned(geo: np.ndarray, origin: tuple[float, float, float] | None, alt_from_
     return geodetic_to_ned(geo[:, 0], geo[:, 1], origin[2] if alt_from_origin else geo[:, 2], origin).reshape(-1, 3)
 
 
-_RULE_OF = {32: local_position_ned, 331: odometry, 33: global_position_int, 30: attitude, 31: attitude_quaternion,
-            83: attitude_target}
+_RULE_OF: dict[int, Callable[[np.ndarray, np.ndarray], int]] = {
+    32: local_position_ned, 331: odometry, 33: global_position_int, 30: attitude, 31: attitude_quaternion,
+    83: lambda r, out: attitude_target(r, out, False)}  # (PX4's rule: MAVSDK talks to PX4)
 
 
 def rule_reason(name: str, fields: dict) -> str | None:
@@ -584,5 +742,6 @@ def warm_up() -> None:
     z = np.zeros(0, np.int64)
     why, val, accepted, out = _scratch(0)
     # mypy cannot count the items of an iterable unpacked before further positional arguments
-    _decode(z, z, z, np.zeros(0), *(_EMPTY_RECORDS[i] for i in _REC_ORDER), st, why, val, accepted, *out)  # type: ignore[call-arg]
+    _decode(z, z, z, np.zeros(0), np.zeros(0), *(_EMPTY_RECORDS[i] for i in _REC_ORDER), st, why, val,  # type: ignore[call-arg]
+            accepted, *out)
     _LOADED = True

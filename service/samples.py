@@ -36,7 +36,8 @@ class AttitudeSample:
 
 @dataclass(frozen=True, slots=True)
 class ThrustSample:
-    """The collective thrust setpoint, normalised 0..1 (PX4's ATTITUDE_TARGET.thrust)."""
+    """The collective thrust setpoint, normalised 0..1 (PX4's ATTITUDE_TARGET.thrust; ArduPilot's
+    read as the motors' collective, service/decode.py ``ardupilot_collective``)."""
 
     t_s: float
     thrust: float
@@ -59,7 +60,8 @@ class LandedState:
 
 @dataclass(frozen=True, slots=True)
 class GroundTruth:
-    """Simulator truth (HIL_STATE_QUATERNION, SIMSTATE, a truth sidecar): for scoring only."""
+    """Simulator truth (HIL_STATE_QUATERNION, SIM_STATE, a truth sidecar): for scoring only. Truth
+    without a time of its own is timed by its arrival (service/decode.py)."""
 
     t_s: float
     vel_ned: np.ndarray  # (3,) m/s

@@ -31,7 +31,7 @@ MAX_PAYLOAD = 255
 # The message ids the service reads (the decoder's table; the replay decodes only these).
 USED_MESSAGE_IDS = {
     "HEARTBEAT": 0, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32,
-    "GLOBAL_POSITION_INT": 33, "ATTITUDE_TARGET": 83, "HIL_STATE_QUATERNION": 115,
+    "GLOBAL_POSITION_INT": 33, "ATTITUDE_TARGET": 83, "SIM_STATE": 108, "HIL_STATE_QUATERNION": 115,
     "SIMSTATE": 164,  # ArduPilot's simulator state (ardupilotmega dialect): truth lat/lng, no time
     "HOME_POSITION": 242, "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331,
 }

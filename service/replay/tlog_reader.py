@@ -2,7 +2,9 @@
 decoder's rules.
 
 A tlog record is an 8-byte big-endian recorder stamp (µs) then one MAVLink 1 (0xFE) or 2 (0xFD)
-frame. The recorder stamp is never used for timing: samples carry the autopilot's own clock.
+frame. Samples carry the autopilot's own clock; the recorder stamp is each frame's arrival time,
+used only to time the truth that has no time of its own (SIM_STATE, SIMSTATE, a PX4
+HIL_STATE_QUATERNION with time_usec 0), by the decoder's rule: the same as live.
 Damage (a byte run that is no frame, a truncated tail, a CRC error) is counted, described once,
 and skipped; reading goes on at the next plausible record.
 
@@ -30,11 +32,20 @@ from . import LogError, ReadStats
 
 CHUNK_FRAMES = 32768  # used frames per batch (bounds memory; the estimator steps a chunk at a time)
 _WANTED = np.array(sorted(wire.ID_NAMES), dtype=np.int64)
+_STAMP_BYTES = np.arange(wire.TLOG_STAMP_LEN, dtype=np.int64)
+
+
+def stamps_s(arr: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The recorder stamps (s) of the records whose frames start at ``starts``: the 8 bytes
+    before each frame, big-endian µs."""
+    raw = arr[starts[:, None] - wire.TLOG_STAMP_LEN + _STAMP_BYTES]
+    return np.ascontiguousarray(raw).view(">u8").reshape(len(starts)).astype(np.float64) * 1e-6
 
 
 class SimstateTruth:
-    """ArduPilot SIMSTATE truth positions (north, east; the decoder stamps them with the
-    vehicle's latest timed message) -> velocity by central differences within a clock epoch."""
+    """ArduPilot SIMSTATE truth positions (north, east; the decoder times them by their arrival
+    on the vehicle's clock) -> velocity by central differences within a clock epoch. Used only
+    where the log has no SIM_STATE (whose velocity is the simulator's own)."""
 
     def __init__(self) -> None:
         self.t: list[np.ndarray] = []
@@ -89,7 +100,8 @@ class TlogSource:
         parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
         for starts, ends, ids, sysids in self._chunks(data, arr):
             if self.fast:
-                cols = self.decoder.decode_frames(self._frames(parser, data, arr, starts, ends, ids, sysids))
+                cols = self.decoder.decode_frames(self._frames(parser, data, arr, starts, ends, ids, sysids,
+                                                               stamps_s(arr, starts)))
                 self.simstate.add(cols)
                 self.fraction = int(ends[-1]) / len(data)
                 yield cols
@@ -101,13 +113,13 @@ class TlogSource:
             msg = self._decode_frame(parser, data, start, end, msgid)
             if msg is None:
                 continue
-            cols = self.decoder.decode_message(msg)
+            cols = self.decoder.decode_message(msg, int.from_bytes(data[start - 8:start], "big") * 1e-6)
             self.simstate.add(cols)
             self.fraction = end / len(data)
             if len(cols):
                 yield cols
 
-    def _frames(self, parser, data: bytes, arr: np.ndarray, starts, ends, ids, sysids) -> FrameBatch:
+    def _frames(self, parser, data: bytes, arr: np.ndarray, starts, ends, ids, sysids, arrival) -> FrameBatch:
         """The frames of a chunk decoded in bulk; a CRC failure is counted in pymavlink's words
         and left out (were pymavlink to accept the frame, its message is used)."""
         recs = wire.decode_records(arr, starts, ends, ids)
@@ -121,7 +133,7 @@ class TlogSource:
                 row[j] = len(records.get(m, ()))
                 records[m] = np.concatenate([records[m], rec]) if m in records else rec
                 keep[j] = True
-        return FrameBatch(ids[keep], sysids[keep], row[keep], records)
+        return FrameBatch(ids[keep], sysids[keep], row[keep], records, arrival_s=arrival[keep])
 
     def _decode_frame(self, parser, data: bytes, start: int, end: int, msgid: int):
         """pymavlink's decode of one frame; None (counted as damage) when it is corrupt."""
@@ -182,10 +194,13 @@ class TlogSource:
         stats.frames += frames
 
     def finish(self) -> dict:
-        """After iteration: the decoder's counts merged into the stats, and SIMSTATE truth."""
+        """After iteration: the decoder's counts merged into the stats; the truth's source, and
+        SIMSTATE truth where the log has no truth samples (SIM_STATE is preferred)."""
         self.stats.skipped.update(self.decoder.ignored)
         truth = None
-        if len(self.simstate):
+        if self.decoder.truth_source is not None:
+            self.stats.truth_source = self.decoder.truth_source
+        elif len(self.simstate):
             self.stats.truth_source = "SIMSTATE (velocity from differenced lat/lng; no vertical)"
             truth = self.simstate.arrays()
         return {"truth": truth, "target_system": self.decoder.target_system}

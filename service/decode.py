@@ -3,12 +3,12 @@
 Each message the service reads has ONE rule function below (compiled): it takes a record of that
 message (service/wire.py: the payload in wire order) and applies the message's rules (finite
 values, unit quaternion, PX4's thrust in 0..1 and ArduPilot's read as the collective, unit
-scaling, ODOMETRY frames, a body-frame velocity rotated to NED, SIM_STATE's degE7 positions). ``decode_frames`` runs them over a batch of frames in arrival order with the
-rules that span messages, in one compiled pass (``_decode``): K = 1 for the live link
-(``MavlinkDecoder.decode``: one pymavlink message), K = a chunk of a log in replay, and MAVSDK's
-values as records of the same messages. Each frame may carry its arrival time (``arrival_s``: the
-receiver's clock live, the recorder's stamp in a tlog; NaN where unknown). The rules that span
-messages:
+scaling, ODOMETRY frames, a body-frame velocity rotated to NED, SIM_STATE's degE7 positions).
+``decode_frames`` runs them over a batch of frames in arrival order with the rules that span
+messages, in one compiled pass (``_decode``): K = 1 for the live link (``MavlinkDecoder.decode``:
+one pymavlink message), K = a chunk of a log in replay, and MAVSDK's values as records of the
+same messages. Each frame may carry its arrival time (``arrival_s``: the receiver's clock live,
+the recorder's stamp in a tlog; NaN where unknown). The rules that span messages:
 
 - the vehicle: the configured system id, or the first autopilot heartbeat (one place: the live
   source asks ``accepted`` instead of filtering again);

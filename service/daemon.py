@@ -2,9 +2,10 @@
 
 Counts everything (samples, estimates, skips by reason, resets, queue drops, sink errors), notices
 a silent link (no position for ``link_timeout_s``: logged, the service keeps waiting and says when
-data returns), stops on SIGTERM/SIGINT or after a duration (draining the queue and closing the
-sinks), and speaks systemd's notify protocol (READY=1, WATCHDOG=1, STATUS=) when $NOTIFY_SOCKET
-is set.
+data returns), says what is missing while it waits (``waiting_reason``: attitude flowing without a
+position, positions without an attitude, nothing at all), stops on SIGTERM/SIGINT or after a
+duration (draining the queue and closing the sinks), and speaks systemd's notify protocol
+(READY=1, WATCHDOG=1, STATUS=) when $NOTIFY_SOCKET is set.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ from .sources.base import LinkEvent, Received, Source, parse_connect
 
 log = logging.getLogger("pi_observer.daemon")
 YIELD_EVERY = 16  # items handled between forced yields, so I/O is read while the queue is busy
+WAITING_EVERY_S = 30.0  # how often the waiting reason is logged again while it lasts
+_SAMPLE_WORDS = {"AttitudeSample": "attitude", "ThrustSample": "thrust", "LandedState": "land detector",
+                 "GroundTruth": "truth"}
 
 
 class SdNotify:
@@ -148,6 +152,7 @@ class Daemon:
         self.last_position: float | None = None
         self._stop = asyncio.Event()
         self._t0 = time.monotonic()
+        self._rate_mark: tuple[float, Counter[str]] = (self._t0, Counter())  # (when, samples then): waiting rates
         self.running = False
         self.failed: BaseException | None = None
 
@@ -173,12 +178,14 @@ class Daemon:
         if took > 1.0:
             log.info("compiled kernels loaded", extra={"fields": {"seconds": round(took, 1)}})
         self._t0 = time.monotonic()
+        self._rate_mark = (self._t0, Counter(self.samples))
         try:
             await self.source.open()
         except BaseException:
             for sig in signals:
                 loop.remove_signal_handler(sig)
             self.sinks.close()
+            await self.source.close()  # (its capture, if any)
             raise
         self.running = True
         log.info("serving", extra={"fields": {"source": self.source.describe(),
@@ -298,10 +305,13 @@ class Daemon:
                 self._event(f"link lost: no position for {now - self.last_position:.1f} s; waiting", "warning",
                             source=self.source.describe())
                 self.notify.send(f"STATUS=link lost, waiting for telemetry on {self.connect}")
-            if self.last_position is None and now - self._t0 > self.link_timeout_s and now - waiting_warned > 30.0:
-                waiting_warned = now
-                log.warning("no telemetry yet", extra={"fields": {"source": self.source.describe(),
-                                                                  "waited_s": round(now - self._t0, 1)}})
+            if now - self._t0 > self.link_timeout_s and now - waiting_warned > WAITING_EVERY_S:
+                why = self.waiting_reason(now)
+                if why is not None:
+                    waiting_warned = now
+                    log.warning(why, extra={"fields": {"source": self.source.describe(),
+                                                       "waited_s": round(now - self._t0, 1)}})
+                    self.notify.send(f"STATUS={why}")
             if self.notify.watchdog_s and now - last_dog >= self.notify.watchdog_s / 2 and not consumer.done():
                 last_dog = now
                 self.notify.send("WATCHDOG=1")
@@ -311,6 +321,38 @@ class Daemon:
                 log.info("status", extra={"fields": status})
                 self.notify.send(f"STATUS={'link lost' if self.lost_since else 'estimating'}: "
                                  f"{self.estimates} estimates, {self.source.queue_drops} queue drops")
+
+    def waiting_reason(self, now: float | None = None) -> str | None:
+        """Why there are no estimates yet, in words (None once estimating, or after the first one):
+        nothing heard; samples flowing without a position (the autopilot's estimator has none yet:
+        ArduPilot's EKF3 before GPS, about 40 s); positions without an attitude (PX4 sends its
+        attitude once EKF2 has aligned: 35-60 s after boot). Rates are over the time since the
+        previous call."""
+        if self.estimates:
+            return None
+        now = time.monotonic() if now is None else now
+        t_mark, before = self._rate_mark
+        dt = max(now - t_mark, 1e-9)
+        self._rate_mark = (now, Counter(self.samples))
+        rate = lambda name: (self.samples[name] - before[name]) / dt
+        if self.last_position is None:
+            flowing = [f"{word} flowing at {rate(name):.0f} Hz" for name, word in _SAMPLE_WORDS.items()
+                       if self.samples[name] - before[name] > 0]
+            if not flowing:
+                return "no telemetry yet" if not sum(self.samples.values()) else \
+                    "no telemetry since the last report (and no position yet)"
+            ignored = {k: v for k, v in self.source.ignored().items()
+                       if k.split(":")[0] in ("LOCAL_POSITION_NED", "ODOMETRY", "GLOBAL_POSITION_INT")}
+            why = (f"no position yet ({', '.join(flowing)}): the autopilot's estimator has none yet "
+                   "(no LOCAL_POSITION_NED, ODOMETRY or GLOBAL_POSITION_INT taken)")
+            return why + (f"; positions ignored: {', '.join(f'{k} x{v}' for k, v in ignored.items())}"
+                          if ignored else "")
+        skipped = self.estimator.counts["skipped: no attitude yet"]
+        if skipped and not self.samples["AttitudeSample"]:
+            pos = self.samples["PositionSample"] - before["PositionSample"]
+            return (f"no attitude yet (positions flowing at {pos / dt:.0f} Hz, {skipped} skipped): the autopilot "
+                    "sends none yet (PX4 streams its attitude once its estimator has aligned)")
+        return None
 
     def status(self) -> dict:
         """A few live counters."""
@@ -326,7 +368,8 @@ class Daemon:
             estimator={k: v for k, v in self.estimator.counts.items() if k != "estimates"},
             source=dict(self.source.counts), ignored=self.source.ignored(), queue_drops=self.source.queue_drops,
             queue_max=self.source.queue_max, queue_size=self.source.queue.maxsize,
-            sink_errors=self.sinks.error_counts(), failed_outputs=self.sinks.failed_outputs(),
+            sink_errors=self.sinks.error_counts(),
+            failed_outputs=self.sinks.failed_outputs() + self.source.failed_outputs(),
             link_losses=self.link_losses, longest_outage_s=self.longest_outage_s,
             latency=self.latency.figures_ms(), latency_estimate=self.latency_estimate.figures_ms(),
             sink_ticks=self.sink_ticks.figures_ms(),
@@ -336,15 +379,18 @@ class Daemon:
 
 # -- wiring from configuration -------------------------------------------------------------------
 def build_source(cfg) -> Source:
-    """The configured source (``cfg``: a ServiceConfig)."""
+    """The configured source (``cfg``: a ServiceConfig), with its link capture (``[sinks] tlog``);
+    a capture file that cannot be opened raises OSError."""
     s, ep = cfg.source, parse_connect(cfg.source.connect)
     target = s.target_system or None
     if s.kind == "mavsdk":
         from .sources.mavsdk_source import MavsdkSource
 
+        if cfg.sinks.tlog:  # (run_cli refuses this first, naming the flag)
+            raise ValueError("sinks.tlog: the MAVSDK source has no raw frames to capture (use the pymavlink source)")
         return MavsdkSource(ep, rates_hz=s.rates, position_time=s.mavsdk_position_time, thrust=s.mavsdk_thrust,
                             truth=s.mavsdk_truth, target_system=target, rate_report_s=s.rate_report_s,
-                            queue_size=cfg.loop.queue_size)
+                            queue_size=cfg.loop.queue_size, truth_hz=s.truth_hz if s.truth else 0.0)
     from .sources.pymavlink_source import PymavlinkSource
 
     signing = None
@@ -352,10 +398,19 @@ def build_source(cfg) -> Source:
         from .sources.signing import Signing
 
         signing = Signing.from_file(s.signing_key, s.signing_link_id)  # SigningKeyError: a clear reason
+    capture = None
+    if cfg.sinks.tlog:
+        from .sources.tlog_capture import TlogCapture
+
+        try:
+            capture = TlogCapture(cfg.sinks.tlog)
+        except OSError as exc:
+            raise SinkSetupError(f"sinks.tlog: {exc}") from None
     return PymavlinkSource(ep, target_system=target, position_source=s.position_source, rates_hz=s.rates,
                            local_port=s.local_port, bind_host=s.bind_host or None, own_system_id=s.system_id,
                            own_component_id=s.component_id, rate_report_s=s.rate_report_s,
-                           queue_size=cfg.loop.queue_size, signing=signing)
+                           queue_size=cfg.loop.queue_size, signing=signing, truth_hz=s.truth_hz if s.truth else 0.0,
+                           capture=capture)
 
 
 class SinkSetupError(ValueError):

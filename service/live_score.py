@@ -139,7 +139,7 @@ class LiveScore(SinkBase):
         rep.longest_gap_s = self.longest_gap_s
         rep.rmse_vs_log_mps, rep.kf_cv_rmse_vs_log_mps = self.obs_log.rmse, self.kf_log.rmse
         rep.rmse_vs_truth_mps, rep.kf_cv_rmse_vs_truth_mps = self.obs_truth.rmse, self.kf_truth.rmse
-        rep.truth_source = "on the link (HIL_STATE_QUATERNION)" if self.truth_samples else None
+        rep.truth_source = f"on the link ({vars(self).get('truth_name') or 'truth'})" if self.truth_samples else None
         if self._weights:
             t = np.array([w[0] for w in self._weights])
             rep.converge_s = converge_time_of(t, np.array([w[1] for w in self._weights]))

@@ -25,6 +25,7 @@ OVERRIDES = {
     "rerun": ("sinks", "rerun"), "rrd": ("sinks", "rrd"), "csv": ("sinks", "csv"),
     "jsonl": ("sinks", "jsonl"), "mavlink_out": ("sinks", "mavlink_out"),
     "log_format": ("log", "format"), "log_level": ("log", "level"), "signing_key": ("source", "signing_key"),
+    "tlog": ("sinks", "tlog"), "truth": ("source", "truth"),
 }
 
 
@@ -70,6 +71,10 @@ def add_run_command(sub) -> None:
     p.add_argument("--mavsdk-position-time", choices=("matched", "receiver"), help="[source.mavsdk_position_time]")
     p.add_argument("--rate", type=_rate, action="append", default=[], metavar="MSG=HZ",
                    help="requested stream rate, repeatable; 0 = leave alone [source.rates]")
+    p.add_argument("--truth", action=argparse.BooleanOptionalAction, default=None,
+                   help="ask a simulator for its truth, by autopilot: SIM_STATE (ArduPilot), HIL_STATE_QUATERNION "
+                        "(PX4), at [source.truth_hz]; scored in the report (default off: a real vehicle has none) "
+                        "[source.truth]")
     add_paper(p, None, " [estimator.paper]")
     p.add_argument("--queue-size", type=int, metavar="N", help="bound of the sample queue [loop.queue_size]")
     p.add_argument("--link-timeout", type=positive_float, metavar="S",
@@ -82,6 +87,10 @@ def add_run_command(sub) -> None:
     p.add_argument("--jsonl", metavar="FILE", help="estimates, truth and events as JSON lines [sinks.jsonl]")
     p.add_argument("--mavlink-out", metavar="URL",
                    help="send estimates over MAVLink, udpout:HOST:PORT [sinks.mavlink_out]")
+    p.add_argument("--tlog", metavar="FILE",
+                   help="capture every MAVLink frame received as a .tlog (receiver's wall-clock stamps, frames as "
+                        "received; on disk within 1 s); `pi-observer replay FILE` gives this run's estimates. "
+                        "pymavlink source only (MAVSDK hands over no raw frames) [sinks.tlog]")
     p.add_argument("--duration", type=positive_float, metavar="S",
                    help="stop by itself after S seconds (default: run until stopped)")
     p.add_argument("--log-format", choices=LOG_FORMATS, help="stderr log format [log.format]")
@@ -120,14 +129,17 @@ def _named(args: argparse.Namespace, dest: str, cfg: ServiceConfig) -> str:
 
 def preflight(cfg: ServiceConfig, args: argparse.Namespace) -> None:
     """Every output checked before the link is opened; PreflightError names the flag or key."""
-    from .preflight import check_extra, check_output_file, check_rerun_live
+    from .preflight import PreflightError, check_extra, check_output_file, check_rerun_live
 
     if cfg.source.kind == "mavsdk":
         check_extra("mavsdk", "mavsdk", f"{_named(args, 'source', cfg)} mavsdk")
+        if cfg.sinks.tlog:
+            raise PreflightError(f"{_named(args, 'tlog', cfg)}: the MAVSDK source hands over no raw MAVLink frames "
+                                 f"to capture; use the pymavlink source ({_named(args, 'source', cfg)} pymavlink)")
     sk = cfg.sinks
     if sk.rerun != "off":
         check_rerun_live(sk.rerun, _named(args, "rerun", cfg))
-    for dest in ("rrd", "csv", "jsonl"):
+    for dest in ("rrd", "csv", "jsonl", "tlog"):
         if getattr(sk, dest):
             check_output_file(getattr(sk, dest), _named(args, dest, cfg))
 
@@ -206,9 +218,9 @@ def build_daemon(cfg: ServiceConfig, sinks: list, notify=None):
                   notify=SdNotify() if notify is None else notify, connect=cfg.source.connect)
 
 
-async def serve(cfg: ServiceConfig, sinks: list, duration_s: float | None = None):
-    """Build the daemon from ``cfg`` and run it; returns (Summary, Daemon)."""
-    daemon = build_daemon(cfg, sinks)
+async def serve(cfg: ServiceConfig, sinks: list, duration_s: float | None = None, daemon=None):
+    """Build the daemon from ``cfg`` (unless given) and run it; returns (Summary, Daemon)."""
+    daemon = build_daemon(cfg, sinks) if daemon is None else daemon
     return await daemon.run(duration_s), daemon
 
 
@@ -239,7 +251,13 @@ def _cmd_run(args) -> int:
 
     score = LiveScore(cfg.flight.position_noise_m, cfg.estimator.reboot_back_s, label=cfg.source.connect)
     try:
-        summary, daemon = asyncio.run(serve(cfg, sinks + [score], args.duration))
+        daemon = build_daemon(cfg, sinks + [score])  # the link capture ([sinks] tlog) opens here
+    except SinkSetupError as exc:
+        for s in sinks:
+            s.close()
+        return usage_error(PROG, exc)
+    try:
+        summary, daemon = asyncio.run(serve(cfg, [], args.duration, daemon))
     except OSError as exc:  # the link could not be opened (port in use, no such device); sinks closed
         print(f"{PROG}: error: source.connect {cfg.source.connect}: {' '.join(str(exc).split())}", file=sys.stderr)
         return 1
@@ -247,6 +265,8 @@ def _cmd_run(args) -> int:
         return 130
     from .replay.report import format_file
 
+    # the message(s) the truth came in, for the report's "truth:" line (SIM_STATE, HIL_STATE_QUATERNION)
+    vars(score)["truth_name"] = getattr(getattr(daemon.source, "decoder", None), "truth_source", None)
     report = score.report(daemon.estimator, f"{cfg.source.connect} (live)")
     logging.getLogger("pi_observer.daemon").info("accuracy", extra={"fields": {
         k: getattr(report, k) for k in ("duration_s", "samples_used", "rmse_vs_log_mps", "rmse_vs_truth_mps",

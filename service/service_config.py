@@ -57,6 +57,8 @@ class SourceConfig:
     mavsdk_thrust: bool = True
     mavsdk_truth: bool = True
     rates: dict = field(default_factory=lambda: dict(DEFAULT_RATES_HZ))
+    truth: bool = False  # ask for the simulator's truth (SIM_STATE / HIL_STATE_QUATERNION, by autopilot)
+    truth_hz: float = 25.0
     signing_key: str = ""  # MAVLink 2 signing key file (mode 0600); "" = signing off
     signing_link_id: int = 0
 
@@ -82,6 +84,8 @@ class SourceConfig:
         if self.mavsdk_position_time not in ("matched", "receiver"):
             raise ValueError("mavsdk_position_time: expected 'matched' or 'receiver', "
                              f"got {self.mavsdk_position_time!r}")
+        if not 0 < self.truth_hz <= 1000:
+            raise ValueError(f"truth_hz: must be a number of Hz in (0, 1000], got {self.truth_hz!r}")
         object.__setattr__(self, "rates", _check_rates(self.rates))
 
 
@@ -127,6 +131,7 @@ class SinksConfig:
     csv: str = ""
     jsonl: str = ""
     mavlink_out: str = ""
+    tlog: str = ""  # every frame the pymavlink source receives, as a .tlog (a capture of the link)
 
     def __post_init__(self) -> None:
         try:

@@ -98,6 +98,10 @@ class Source(ABC):
         """What arrived but fed nothing, by reason."""
         return {}
 
+    def failed_outputs(self) -> list[str]:
+        """The source's own outputs that lost data (a link capture), named; [] when none."""
+        return []
+
     def _emit(self, item: Sample | LinkEvent, arrival_ns: int | None = None) -> None:
         """Queue one item; when full, drop the oldest (counted) so memory and latency stay bounded."""
         rx = Received(item, time.perf_counter_ns() if arrival_ns is None else arrival_ns)

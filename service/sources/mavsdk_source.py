@@ -18,9 +18,16 @@ What comes from where:
 - attitude: ``telemetry.attitude_quaternion`` (its ``timestamp_us`` is the autopilot's).
 - thrust setpoint: the telemetry plugin has none (ACTUATOR_CONTROL_TARGET is not PX4's
   ATTITUDE_TARGET), so ATTITUDE_TARGET through MavlinkDirect when ``thrust`` is on; otherwise
-  the observer uses its hover-thrust prior.
+  the observer uses its hover-thrust prior. It is read as PX4's (the HEARTBEAT record below says PX4:
+  MAVSDK is PX4's SDK); an ArduPilot's, whose thrust is the throttle before angle boost, needs
+  the pymavlink source.
 - simulator truth: ``telemetry.ground_truth`` has only lat/lon/alt, so HIL_STATE_QUATERNION's
-  velocity through MavlinkDirect when ``truth`` is on.
+  velocity through MavlinkDirect when ``truth`` is on (asked for at ``truth_hz`` when > 0). PX4
+  1.15 sends it with ``time_usec`` 0: the decoder times it by its delivery, mapped onto the
+  autopilot clock by the attitude stream's (each value carries its delivery time, except the
+  positions, whose delivery is not that of the message that timed them).
+- no raw frames: MAVSDK hands over decoded values, so this source cannot capture the link
+  (``--tlog`` needs the pymavlink source).
 
 - land detector and arming: ``telemetry.landed_state`` and ``telemetry.armed`` (EXTENDED_SYS_STATE
   and HEARTBEAT underneath, rate set with ``set_rate_landed_state``); neither carries a time, so
@@ -167,13 +174,15 @@ class MavsdkSource(Source):
 
     def __init__(self, endpoint: Endpoint, *, rates_hz: dict[str, float] | None = None, position_time: str = "matched",
                  thrust: bool = True, truth: bool = True, target_system: int | None = None,
-                 rate_report_s: float = 5.0, discover_timeout_s: float = 5.0, queue_size: int = 1024):
+                 rate_report_s: float = 5.0, discover_timeout_s: float = 5.0, queue_size: int = 1024,
+                 truth_hz: float = 0.0):
         super().__init__(queue_size)
         if position_time not in ("matched", "receiver"):
             raise ValueError(f"position_time: expected 'matched' or 'receiver', got {position_time!r}")
         self.endpoint, self.url = endpoint, mavsdk_url(endpoint)
         self.rates_hz = dict(rates_hz or {})
         self.position_time, self.want_thrust, self.want_truth = position_time, thrust, truth
+        self.truth_hz = truth_hz if truth else 0.0
         self.target_system = target_system
         self.rate_report_s, self.discover_timeout_s = rate_report_s, discover_timeout_s
         self._sdk: Any | None = None  # a mavsdk.asyncio.Mavsdk while open (mavsdk has no type information)
@@ -193,11 +202,14 @@ class MavsdkSource(Source):
     def ignored(self) -> dict[str, int]:
         return dict(self._ignored) | dict(self.decoder.ignored)
 
-    def _decode(self, name: str, fields: dict, arrival: int, t_s: float = np.nan) -> None:
-        """One message's values through the decoder's rules; its sample (if any) is emitted."""
+    def _decode(self, name: str, fields: dict, arrival: int, t_s: float = np.nan,
+                timed_by_arrival: bool = True) -> None:
+        """One message's values through the decoder's rules (``arrival``, perf_counter ns, is also
+        the decoder's arrival time unless ``timed_by_arrival`` is False); its sample is emitted."""
         sysid = self._sysid
         assert sysid is not None  # _run sets it before any stream starts
-        for sample in self.decoder.decode_frames(FrameBatch.of(sysid, name, fields, t_s)).to_samples():
+        arrival_s = arrival * 1e-9 if timed_by_arrival else np.nan
+        for sample in self.decoder.decode_frames(FrameBatch.of(sysid, name, fields, t_s, arrival_s)).to_samples():
             self._emit(sample, arrival)
 
     def _skip(self, why: str) -> None:
@@ -314,7 +326,8 @@ class MavsdkSource(Source):
                 self._emit_by_clock(pos, ref, arrival, time.monotonic())
 
     def _emit_position(self, t: float, pos: dict, ref: dict, arrival: int) -> None:
-        self._decode("LOCAL_POSITION_NED", pos | ref, arrival, t)
+        # its delivery is not the arrival of the raw message whose time it took: no clock-map point
+        self._decode("LOCAL_POSITION_NED", pos | ref, arrival, t, timed_by_arrival=False)
 
     def _emit_by_clock(self, pos, ref, arrival: int, recv_s: float) -> None:
         t = self._clock.to_autopilot(recv_s)
@@ -428,6 +441,10 @@ class MavsdkSource(Source):
         for name in ("ATTITUDE_TARGET", "HIL_STATE_QUATERNION", "ATTITUDE"):
             if r.get(name, 0) > 0 and direct is not None:
                 await attempt(name, self._set_interval(direct, sysid, name, r[name]))
+        if self.truth_hz > 0 and "HIL_STATE_QUATERNION" not in r and direct is not None:  # PX4's truth
+            r = dict(r, HIL_STATE_QUATERNION=self.truth_hz)
+            await attempt("HIL_STATE_QUATERNION", self._set_interval(direct, sysid, "HIL_STATE_QUATERNION",
+                                                                     self.truth_hz))
         if results:
             self._event("rates requested", f"({why}) " + ", ".join(f"{k} {r[k]:g} Hz {v}" for k, v in results.items()))
         self.rates.rates()

@@ -8,7 +8,14 @@ PX4 learns this client's address), asks for the configured stream rates with
 MAV_CMD_SET_MESSAGE_INTERVAL once the vehicle is heard (again after a reboot or a silence), and
 reports the rates the vehicle actually streams. EXTENDED_SYS_STATE (the land detector, which
 not every link streams by default) is also requested, at ``landed_state_hz``, unless the
-configured rates name it: sent once per request round without waiting for its answer.
+configured rates name it: sent once per request round without waiting for its answer. With
+``truth_hz`` > 0 the simulator's truth is asked for too, by autopilot (HEARTBEAT): SIM_STATE from
+ArduPilot, HIL_STATE_QUATERNION from PX4 (unless the configured rates name it).
+
+Each frame's arrival is stamped with the receiver's wall clock in µs (taken once against the
+monotonic clock, so it never steps): the decoder times the truth that has no time of its own by
+it, and ``capture`` (a TlogCapture, ``--tlog``) records every frame received with that stamp,
+so a replay of the capture gives the same samples as the live run.
 
 ``udpout:HOST:PORT`` binds a fixed local port (``local_port``, default 14541): PX4 keeps
 answering the first address it heard, so a restarted daemon must come back on the same one.
@@ -34,6 +41,9 @@ log = logging.getLogger(__name__)
 
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 LANDED_STATE_HZ = 2.0  # EXTENDED_SYS_STATE, requested beside the configured rates (landed state)
+MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4 = 3, 12
+TRUTH_MESSAGE = {MAV_AUTOPILOT_ARDUPILOTMEGA: "SIM_STATE", MAV_AUTOPILOT_PX4: "HIL_STATE_QUATERNION"}
+AUTOPILOT_WAIT_S = 3.0  # how long the truth request waits for the vehicle's heartbeat (its autopilot)
 SILENCE_REREQUEST_S = 3.0  # after this long without the vehicle, ask for the rates again
 ACK_TIMEOUT_S = 1.0
 ACK_TRIES = 3
@@ -121,7 +131,8 @@ class PymavlinkSource(Source):
                  rates_hz: dict[str, float] | None = None, local_port: int = 14541, bind_host: str | None = None,
                  own_system_id: int = 1, own_component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER,
                  rate_report_s: float = 5.0, heartbeat_s: float = 1.0, reconnect_s: float = 1.0,
-                 queue_size: int = 1024, signing=None, landed_state_hz: float = LANDED_STATE_HZ):
+                 queue_size: int = 1024, signing=None, landed_state_hz: float = LANDED_STATE_HZ,
+                 truth_hz: float = 0.0, capture=None):
         super().__init__(queue_size)
         self.endpoint = endpoint
         self.decoder = MavlinkDecoder(target_system, position_source)
@@ -130,6 +141,9 @@ class PymavlinkSource(Source):
             if not hasattr(mavlink2, f"MAVLINK_MSG_ID_{name}"):
                 raise ValueError(f"rates: unknown MAVLink message {name!r}")
         self.landed_state_hz = landed_state_hz
+        self.truth_hz = truth_hz
+        self.capture = capture  # a TlogCapture, or None
+        self._wall_offset_ns = time.time_ns() - time.perf_counter_ns()  # arrival (perf) -> wall clock
         self.local_port, self.bind_host = local_port, bind_host
         self.rate_report_s, self.heartbeat_s, self.reconnect_s = rate_report_s, heartbeat_s, reconnect_s
         self.mav = self._parser(own_system_id, own_component_id)
@@ -218,6 +232,13 @@ class PymavlinkSource(Source):
             self._transport.close()
             self._transport = None
         self._close_serial()
+        if self.capture is not None:
+            self.capture.close()
+
+    def failed_outputs(self) -> list[str]:
+        """The source's own outputs that lost data (the tlog capture), named."""
+        cap = self.capture
+        return [cap.describe_failure()] if cap is not None and cap.failed else []
 
     # -- transports --------------------------------------------------------------------------
     async def _tcp_loop(self) -> None:
@@ -354,6 +375,7 @@ class PymavlinkSource(Source):
             self._garbage(f"parser error ({exc})")
             return False
         good = False
+        stamp_us = (arrival_ns + self._wall_offset_ns) // 1000
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 self.counts["bad frames"] += 1
@@ -361,7 +383,9 @@ class PymavlinkSource(Source):
                 self._garbage("malformed MAVLink data")
                 continue
             good = True
-            self._on_message(msg, arrival_ns)
+            if self.capture is not None:
+                self.capture.write(stamp_us, msg.get_msgbuf())
+            self._on_message(msg, arrival_ns, stamp_us * 1e-6)
         return good
 
     def _garbage(self, what: str) -> None:
@@ -370,9 +394,9 @@ class PymavlinkSource(Source):
             self._garbage_reported = now
             self._event("bad data", f"{what} on {self.endpoint}: ignored (counted)", "warning")
 
-    def _on_message(self, msg, arrival_ns: int) -> None:
+    def _on_message(self, msg, arrival_ns: int, arrival_s: float = float("nan")) -> None:
         self.counts["frames"] += 1
-        sample = self.decoder.decode(msg)
+        sample = self.decoder.decode(msg, arrival_s)
         if not self.decoder.accepted:  # the decoder's vehicle rule said no (counted there)
             target, src = self.decoder.target_system, msg.get_srcSystem()
             if target is not None and src not in self._known_others and src != self._own[0]:
@@ -442,20 +466,14 @@ class PymavlinkSource(Source):
         for name, hz in self.rates_hz.items():
             if hz <= 0:
                 continue
-            msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
-            cmd = self.mav.command_long_encode(target, 0, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                               msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
-            result = "no answer"
-            for _ in range(ACK_TRIES):
-                self._ack = asyncio.get_running_loop().create_future()
-                self._send_msg(cmd)
-                try:
-                    code = await asyncio.wait_for(self._ack, ACK_TIMEOUT_S)
-                except TimeoutError:
-                    continue
-                result = _MAV_RESULT.get(code, f"result {code}")
-                break
-            granted[name] = f"{hz:g} Hz {result}"
+            granted[name] = await self._set_interval(target, getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"), hz)
+        if self.truth_hz > 0:
+            truth = await self._truth_message()
+            if truth is None:
+                granted["truth"] = f"not asked for (autopilot {self.decoder.autopilot}: not ArduPilot or PX4)"
+            elif truth not in self.rates_hz:
+                granted[truth] = await self._set_interval(target, getattr(mavlink2, f"MAVLINK_MSG_ID_{truth}"),
+                                                          self.truth_hz) + " (the simulator's truth)"
         if "EXTENDED_SYS_STATE" not in self.rates_hz and self.landed_state_hz > 0:
             # The land detector (LandedState): sent once, its answer not awaited (so it never delays
             # the configured rates); "rates measured" shows whether it streams.
@@ -470,6 +488,31 @@ class PymavlinkSource(Source):
         await asyncio.sleep(self.rate_report_s)
         self._event("rates measured",
                     f"vehicle streams over {self.rate_report_s:g} s: {format_rates(self.rates.rates())}")
+
+
+    async def _set_interval(self, target: int, msg_id: int, hz: float) -> str:
+        """SET_MESSAGE_INTERVAL for one message, retried until acked: "HZ Hz RESULT"."""
+        cmd = self.mav.command_long_encode(target, 0, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                           msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+        result = "no answer"
+        for _ in range(ACK_TRIES):
+            self._ack = asyncio.get_running_loop().create_future()
+            self._send_msg(cmd)
+            try:
+                code = await asyncio.wait_for(self._ack, ACK_TIMEOUT_S)
+            except TimeoutError:
+                continue
+            result = _MAV_RESULT.get(code, f"result {code}")
+            break
+        return f"{hz:g} Hz {result}"
+
+    async def _truth_message(self) -> str | None:
+        """The simulator-truth message of the vehicle's autopilot (waits a little for its heartbeat)."""
+        for _ in range(int(AUTOPILOT_WAIT_S / 0.1)):
+            if self.decoder.autopilot is not None:
+                break
+            await asyncio.sleep(0.1)
+        return TRUTH_MESSAGE.get(self.decoder.autopilot)
 
 
 def _is_loopback(host: str) -> bool:

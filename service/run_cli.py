@@ -70,7 +70,7 @@ def add_run_command(sub) -> None:
                    help="auto, LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT [source.position_source]")
     p.add_argument("--mavsdk-position-time", choices=("matched", "receiver"), help="[source.mavsdk_position_time]")
     p.add_argument("--rate", type=_rate, action="append", default=[], metavar="MSG=HZ",
-                   help="requested stream rate, repeatable; 0 = leave alone [source.rates]")
+                   help="requested stream rate, repeatable; 0 = leave alone, -1 = stop it [source.rates]")
     p.add_argument("--truth", action=argparse.BooleanOptionalAction, default=None,
                    help="ask a simulator for its truth, by autopilot: SIM_STATE (ArduPilot), HIL_STATE_QUATERNION "
                         "(PX4), at [source.truth_hz]; scored in the report (default off: a real vehicle has none) "

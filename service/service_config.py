@@ -34,8 +34,8 @@ def _check_rates(rates: Any) -> dict[str, float]:
     for name, hz in rates.items():
         if not hasattr(mavlink2, f"MAVLINK_MSG_ID_{name}"):
             raise ValueError(f"rates: {name!r} is not a MAVLink message name")
-        if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not 0 <= hz <= 1000:
-            raise ValueError(f"rates: {name} must be a number of Hz in 0..1000, got {hz!r}")
+        if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not (0 <= hz <= 1000 or hz == -1):
+            raise ValueError(f"rates: {name} must be a number of Hz in 0..1000, or -1 (stop it), got {hz!r}")
         out[name] = float(hz)
     return out
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from pi_common.endpoints import Endpoint, EndpointError, parse_endpoint  # noqa: F401 - EndpointError: re-exported
 
-from ..samples import Sample
+from ..samples import PositionSample, Sample
 
 SOURCE_KINDS = ("udpin", "udpout", "tcpout", "serial")  # what PymavlinkSource and MavsdkSource open (no tcpin)
 
@@ -81,6 +81,7 @@ class Source(ABC):
         self.queue_drops = 0
         self.queue_max = 0
         self.rates = RateMeter()
+        self.positions = 0  # position samples emitted (the rate report waits for the first)
 
     @abstractmethod
     async def open(self) -> None:
@@ -105,6 +106,8 @@ class Source(ABC):
     def _emit(self, item: Sample | LinkEvent, arrival_ns: int | None = None) -> None:
         """Queue one item; when full, drop the oldest (counted) so memory and latency stay bounded."""
         rx = Received(item, time.perf_counter_ns() if arrival_ns is None else arrival_ns)
+        if type(item) is PositionSample:
+            self.positions += 1
         q = self.queue
         if q.full():
             try:
@@ -118,6 +121,23 @@ class Source(ABC):
 
     def _event(self, kind: str, text: str, level: str = "info", t_s: float | None = None) -> None:
         self._emit(LinkEvent(kind, text, level, t_s))
+
+    async def _report_rates(self, window_s: float) -> None:
+        """Log the rates the vehicle streams over ``window_s``; a window without a position (the
+        autopilot's estimator has none yet, e.g. EKF3's first 40 s) is reported again over the
+        first ``window_s`` once positions flow."""
+        self.rates.rates()  # restart the measuring window
+        n0 = self.positions
+        await asyncio.sleep(window_s)
+        self._event("rates measured", f"vehicle streams over {window_s:g} s: {format_rates(self.rates.rates())}")
+        if self.positions > n0:
+            return
+        while self.positions == n0:
+            await asyncio.sleep(0.1)
+        self.rates.rates()
+        await asyncio.sleep(window_s)
+        self._event("rates measured", f"vehicle streams over {window_s:g} s, positions flowing: "
+                                      f"{format_rates(self.rates.rates())}")
 
     def __aiter__(self) -> Source:
         return self

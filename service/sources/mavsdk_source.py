@@ -57,7 +57,7 @@ import numpy as np
 from ..decode import MAV_MODE_FLAG_SAFETY_ARMED, FrameBatch, MavlinkDecoder, rule_reason
 from ..epochs import REBOOT, REBOOT_BACK_S, REBOOT_CONFIRM, RebootDetector
 from ..wire import USED_MESSAGE_IDS
-from .base import Endpoint, Source, format_rates
+from .base import Endpoint, Source
 
 log = logging.getLogger(__name__)
 
@@ -445,19 +445,20 @@ class MavsdkSource(Source):
             r = dict(r, HIL_STATE_QUATERNION=self.truth_hz)
             await attempt("HIL_STATE_QUATERNION", self._set_interval(direct, sysid, "HIL_STATE_QUATERNION",
                                                                      self.truth_hz))
+        for name, hz in r.items():  # -1: stop a stream the vehicle sends unasked
+            if hz < 0 and name in MSG_ID and direct is not None:
+                await attempt(name, self._set_interval(direct, sysid, name, hz))
         if results:
-            self._event("rates requested", f"({why}) " + ", ".join(f"{k} {r[k]:g} Hz {v}" for k, v in results.items()))
-        self.rates.rates()
-        await asyncio.sleep(self.rate_report_s)
-        self._event("rates measured",
-                    f"vehicle streams over {self.rate_report_s:g} s: {format_rates(self.rates.rates())}")
+            self._event("rates requested", f"({why}) " + ", ".join(
+                f"{k} {r[k]:g} Hz {v}" if r[k] > 0 else f"{k} stopped {v}" for k, v in results.items()))
+        await self._report_rates(self.rate_report_s)
 
     @staticmethod
     async def _set_interval(direct, sysid: int, name: str, hz: float) -> None:
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
         fields = {"target_system": sysid, "target_component": 1, "command": 511, "confirmation": 0,
-                  "param1": MSG_ID[name], "param2": 1e6 / hz, "param3": 0, "param4": 0, "param5": 0,
+                  "param1": MSG_ID[name], "param2": 1e6 / hz if hz > 0 else -1, "param3": 0, "param4": 0, "param5": 0,
                   "param6": 0, "param7": 0}
         ack = await direct.send_command(MavlinkMessage(message_name="COMMAND_LONG", system_id=0, component_id=0,
                                                        target_system_id=sysid, target_component_id=1,

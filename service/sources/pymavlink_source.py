@@ -1,12 +1,14 @@
 """MAVLink over UDP, TCP or serial, parsed with pymavlink inside asyncio (no reader threads).
 
-Bytes arrive through an ``asyncio.DatagramProtocol`` (UDP), an ``asyncio.Protocol`` (TCP, with
-reconnection) or ``loop.add_reader`` (serial); pymavlink's v2.0 parser (which also reads
+Bytes arrive through an ``asyncio.DatagramProtocol`` (UDP), an ``asyncio.Protocol`` (TCP, made
+again when it drops or stays silent ``TCP_SILENCE_S``: ArduPilot SITL accepts a companion before
+it is ready and may then never speak on that connection) or ``loop.add_reader`` (serial); pymavlink's v2.0 parser (which also reads
 MAVLink 1 frames) turns them into messages, and ``MavlinkDecoder`` into samples stamped with the
 autopilot's own ``time_boot_ms``/``time_usec``. The source sends a HEARTBEAT every second (so
 PX4 learns this client's address), asks for the configured stream rates with
-MAV_CMD_SET_MESSAGE_INTERVAL once the vehicle is heard (again after a reboot or a silence), and
-reports the rates the vehicle actually streams. EXTENDED_SYS_STATE (the land detector, which
+MAV_CMD_SET_MESSAGE_INTERVAL once the vehicle is heard (again after a reboot or a silence; a rate
+of -1 stops a stream), and reports the rates the vehicle actually streams (again once positions
+flow, when the first window had none). EXTENDED_SYS_STATE (the land detector, which
 not every link streams by default) is also requested, at ``landed_state_hz``, unless the
 configured rates name it: sent once per request round without waiting for its answer. With
 ``truth_hz`` > 0 the simulator's truth is asked for too, by autopilot (HEARTBEAT): SIM_STATE from
@@ -35,7 +37,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from ..decode import MavlinkDecoder
 from ..epochs import REBOOT, REBOOT_BACK_S, REBOOT_CONFIRM, RebootDetector
 from ..samples import GroundTruth
-from .base import Endpoint, EndpointError, Source, format_rates
+from .base import Endpoint, EndpointError, Source
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,7 @@ class _Udp(asyncio.DatagramProtocol):
         self.src.counts[f"udp error: {type(exc).__name__}"] += 1
 
 
+TCP_SILENCE_S = 5.0  # a TCP connection without a byte for this long is made again
 STREAM_SLICE = 4096  # bytes of a TCP or serial stream parsed per turn of the event loop
 
 
@@ -81,11 +84,13 @@ class _Tcp(asyncio.Protocol):
         self.parsing = False
         self.lost_exc: Exception | None = None
         self.closed = False
+        self.last_rx = time.monotonic()  # connected, or the last bytes
 
     def connection_made(self, transport) -> None:
         self.transport = transport
 
     def data_received(self, data: bytes) -> None:
+        self.last_rx = time.monotonic()
         if not self.pending:
             self.arrival_ns = time.perf_counter_ns()
         self.pending += data
@@ -258,12 +263,26 @@ class PymavlinkSource(Source):
             failures = 0
             self._transport = transport
             self._event("link", f"tcp connected to {ep.host}:{ep.port}")
-            lost = await proto.lost
+            lost = await self._until_lost_or_silent(transport, proto)
             self._transport = None
             if not self._closed:
                 self._event("link", f"tcp connection to {ep.host}:{ep.port} lost ({lost or 'closed by peer'}); "
                                     f"reconnecting", "warning")
                 await asyncio.sleep(self.reconnect_s)
+
+    async def _until_lost_or_silent(self, transport, proto: _Tcp):
+        """Wait for the connection to drop; one that stays silent ``TCP_SILENCE_S`` (not even a
+        heartbeat: a server that accepted before it was ready, a half-open connection) is closed
+        here, to be made again."""
+        while True:
+            try:
+                return await asyncio.wait_for(asyncio.shield(proto.lost), 0.5)
+            except TimeoutError:
+                silent = time.monotonic() - proto.last_rx
+                if silent > TCP_SILENCE_S:
+                    transport.close()
+                    await proto.lost
+                    return f"silent for {silent:.1f} s"
 
     def _open_serial(self) -> None:
         import termios
@@ -464,7 +483,7 @@ class PymavlinkSource(Source):
         target = self.decoder.target_system or 1
         granted = {}
         for name, hz in self.rates_hz.items():
-            if hz <= 0:
+            if hz == 0:  # leave the vehicle's rate alone
                 continue
             granted[name] = await self._set_interval(target, getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"), hz)
         if self.truth_hz > 0:
@@ -484,16 +503,14 @@ class PymavlinkSource(Source):
         self.granted = granted
         if granted:
             self._event("rates requested", f"({why}) " + ", ".join(f"{k} {v}" for k, v in granted.items()))
-        self.rates.rates()  # restart the measuring window
-        await asyncio.sleep(self.rate_report_s)
-        self._event("rates measured",
-                    f"vehicle streams over {self.rate_report_s:g} s: {format_rates(self.rates.rates())}")
+        await self._report_rates(self.rate_report_s)
 
 
     async def _set_interval(self, target: int, msg_id: int, hz: float) -> str:
-        """SET_MESSAGE_INTERVAL for one message, retried until acked: "HZ Hz RESULT"."""
+        """SET_MESSAGE_INTERVAL for one message (a negative rate: interval -1, stop it), retried
+        until acked: "HZ Hz RESULT" or "stopped RESULT"."""
         cmd = self.mav.command_long_encode(target, 0, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                           msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+                                           msg_id, 1e6 / hz if hz > 0 else -1, 0, 0, 0, 0, 0)
         result = "no answer"
         for _ in range(ACK_TRIES):
             self._ack = asyncio.get_running_loop().create_future()
@@ -504,7 +521,7 @@ class PymavlinkSource(Source):
                 continue
             result = _MAV_RESULT.get(code, f"result {code}")
             break
-        return f"{hz:g} Hz {result}"
+        return f"{hz:g} Hz {result}" if hz > 0 else f"stopped {result}"
 
     async def _truth_message(self) -> str | None:
         """The simulator-truth message of the vehicle's autopilot (waits a little for its heartbeat)."""

@@ -265,3 +265,87 @@ def test_a_tcp_burst_is_parsed_in_slices_in_order_and_the_loop_keeps_its_turns()
     assert xs == [float(k) for k in range(400)] * 2  # every frame, in order, none lost at a slice boundary
     assert turns >= len(burst) // STREAM_SLICE  # the other task ran between the slices
     assert tr.pauses >= 1
+
+
+@pytest.mark.network
+def test_minus_one_stops_a_stream_and_the_rates_are_measured_again_once_positions_flow():
+    local = free_udp_port()
+
+    async def go():
+        veh = Vehicle()
+        src = PymavlinkSource(parse_connect(f"udpout://127.0.0.1:{veh.port}"), local_port=local,
+                              rates_hz={"ATTITUDE": -1.0, "LOCAL_POSITION_NED": 30.0}, rate_report_s=0.3,
+                              landed_state_hz=0.0)
+        await src.open()
+        loop = asyncio.get_running_loop()
+        send = lambda m: loop.sock_sendto(veh.sock, veh.frame(m), ("127.0.0.1", local))
+        intervals = {}
+        try:
+            await veh.recv()
+            await send(veh.mav.heartbeat_encode(2, 12, 0, 0, 4))
+            while len(intervals) < 2:  # both requests, each acked
+                for m in (await veh.recv())[0]:
+                    if m.get_type() == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                        intervals[int(m.param1)] = m.param2
+                        await send(veh.mav.command_ack_encode(m.command, 0, 0, 0, 255, 191))
+            for k in range(8):  # the first window: attitude only (the estimator has no position yet)
+                await send(veh.mav.attitude_encode(1000 + 50 * k, 0.0, 0.0, 0.0, 0, 0, 0))
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.3)
+            for k in range(8):
+                await send(veh.mav.local_position_ned_encode(2000 + 50 * k, 1.0, 2.0, -3.0, 0, 0, 0))
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.5)
+        finally:
+            await src.close()
+        items = []
+        while not src.queue.empty():
+            items.append(src.queue.get_nowait().item)
+        return intervals, [i.text for i in items if isinstance(i, LinkEvent) and i.kind == "rates measured"], [
+            i.text for i in items if isinstance(i, LinkEvent) and i.kind == "rates requested"]
+
+    intervals, measured, requested = asyncio.run(go())
+    assert intervals == {30: -1.0, 32: pytest.approx(1e6 / 30.0)}
+    assert "ATTITUDE stopped accepted" in requested[0] and "LOCAL_POSITION_NED 30 Hz accepted" in requested[0]
+    assert len(measured) == 2, measured
+    assert "LOCAL_POSITION_NED" not in measured[0] and "ATTITUDE" in measured[0]
+    assert "positions flowing" in measured[1] and "LOCAL_POSITION_NED" in measured[1]
+
+
+@pytest.mark.network
+def test_a_silent_tcp_connection_is_made_again(monkeypatch):
+    import service.sources.pymavlink_source as ps
+
+    monkeypatch.setattr(ps, "TCP_SILENCE_S", 0.6)
+
+    async def go():
+        veh = Vehicle()
+        veh.sock.close()
+        accepted = []
+
+        async def serve(reader, writer):  # the first connection is accepted and never spoken to
+            accepted.append(writer)
+            if len(accepted) > 1:
+                writer.write(veh.frame(veh.mav.heartbeat_encode(2, 12, 0, 0, 4)))
+                writer.write(veh.frame(veh.mav.local_position_ned_encode(1000, 1.0, 0.0, 0.0, 0, 0, 0)))
+                await writer.drain()
+            await asyncio.sleep(5.0)
+
+        server = await asyncio.start_server(serve, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        src = PymavlinkSource(parse_connect(f"tcpout://127.0.0.1:{port}"), reconnect_s=0.1, rate_report_s=0.1)
+        await src.open()
+        items = []
+        try:
+            while not any(isinstance(i, PositionSample) for i in items):
+                items.append((await asyncio.wait_for(src.__anext__(), 5.0)).item)
+        finally:
+            await src.close()
+            for w in accepted:
+                w.close()
+            server.close()
+        return len(accepted), [i.text for i in items if isinstance(i, LinkEvent) and i.kind == "link"]
+
+    n, links = asyncio.run(go())
+    assert n == 2
+    assert any("silent for" in t and "reconnecting" in t for t in links), links

@@ -1,18 +1,18 @@
 """MAVLink over UDP, TCP or serial, parsed with pymavlink inside asyncio (no reader threads).
 
-Bytes arrive through an ``asyncio.DatagramProtocol`` (UDP), an ``asyncio.Protocol`` (TCP, made
-again when it drops or stays silent ``TCP_SILENCE_S``: ArduPilot SITL accepts a companion before
-it is ready and may then never speak on that connection) or ``loop.add_reader`` (serial); pymavlink's v2.0 parser (which also reads
-MAVLink 1 frames) turns them into messages, and ``MavlinkDecoder`` into samples stamped with the
-autopilot's own ``time_boot_ms``/``time_usec``. The source sends a HEARTBEAT every second (so
-PX4 learns this client's address), asks for the configured stream rates with
-MAV_CMD_SET_MESSAGE_INTERVAL once the vehicle is heard (again after a reboot or a silence; a rate
-of -1 stops a stream), and reports the rates the vehicle actually streams (again once positions
-flow, when the first window had none). EXTENDED_SYS_STATE (the land detector, which
-not every link streams by default) is also requested, at ``landed_state_hz``, unless the
-configured rates name it: sent once per request round without waiting for its answer. With
-``truth_hz`` > 0 the simulator's truth is asked for too, by autopilot (HEARTBEAT): SIM_STATE from
-ArduPilot, HIL_STATE_QUATERNION from PX4 (unless the configured rates name it).
+Bytes arrive through an ``asyncio.DatagramProtocol`` (UDP), an ``asyncio.Protocol`` (TCP, made again
+when it drops or stays silent ``TCP_SILENCE_S``: ArduPilot SITL accepts a companion before it is
+ready and may then never speak on that connection) or ``loop.add_reader`` (serial); pymavlink's v2.0
+parser (which also reads MAVLink 1 frames) turns them into messages, and ``MavlinkDecoder`` into
+samples stamped with the autopilot's own ``time_boot_ms``/``time_usec``. The source sends a
+HEARTBEAT every second (so PX4 learns this client's address), asks for the configured stream rates
+with MAV_CMD_SET_MESSAGE_INTERVAL once the vehicle is heard (again after a reboot or a silence; a
+rate of -1 stops a stream), and reports the rates the vehicle actually streams (again once positions
+flow, when the first window had none). EXTENDED_SYS_STATE (the land detector, which not every link
+streams by default) is also requested, at ``landed_state_hz``, unless the configured rates name it:
+sent once per request round without waiting for its answer. With ``truth_hz`` > 0 the simulator's
+truth is asked for too, by autopilot (HEARTBEAT): SIM_STATE from ArduPilot, HIL_STATE_QUATERNION
+from PX4 (unless the configured rates name it).
 
 Each frame's arrival is stamped with the receiver's wall clock in µs (taken once against the
 monotonic clock, so it never steps): the decoder times the truth that has no time of its own by

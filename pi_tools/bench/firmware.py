@@ -67,7 +67,7 @@ class FlightRecord:
 
 def spec_of(v: Variation, timeout_s: float = FLIGHT_TIMEOUT_S) -> SessionSpec:
     return SessionSpec(v.firmware, v.plan, v.speed, v.frame, v.boot_params(), v.rates(),
-                       daemon_args=["--tlog", "link.tlog"], timeout_s=timeout_s)
+                       daemon_args=["--truth", "--tlog", "link.tlog"], timeout_s=timeout_s)
 
 
 def fly_and_score(v: Variation, out: Path, progress=None) -> FlightRecord:
@@ -107,14 +107,16 @@ def score(rec: FlightRecord, res: SessionResult, folder: Path) -> None:
     rec.rows = result.rows
     rec.notes += result.notes
     rec.windows = real._flights_json(result.windows) if result.windows else []
-    flight = next(r for r in result.rows if r["estimator"] == "flight" and r["link"] == "native")
-    rec.live = score_live(folder / "estimates.csv", result.windows, flight)
-    rec.hover = hover_figures(rec, res, folder, cfg, result)
+    data = real.read_log(tlog)
+    replayed, _ = real.run_flight(data.samples, cfg)
+    rec.live = score_live(folder / "estimates.csv", result.windows, replayed)
+    rec.hover = hover_figures(rec, res, cfg, result, data)
 
 
-def score_live(csv: Path, windows, flight_row: dict) -> dict:
+def score_live(csv: Path, windows, replayed) -> dict:
     """The daemon's own estimates over the same airborne window: RMSE against truth and against the
-    EKF, and how far they are from the replayed observer's (same times)."""
+    EKF, and how far they are from the replayed observer's (``live_vs_replay_mps``, the largest
+    velocity difference at the same times; ``unmatched``: estimates only one of them has)."""
     from . import real
 
     d = np.genfromtxt(csv, delimiter=",", names=True)
@@ -138,6 +140,13 @@ def score_live(csv: Path, windows, flight_row: dict) -> dict:
     ok_true = air & np.isfinite(err_true).all(axis=1)
     out = {"estimates": int(len(t)), "scored_samples": int(ok_ref.sum()), "truth_samples": int(ok_true.sum()),
            "rmse_mps": _rms(err_ref[ok_ref]), "rmse_truth_mps": _rms(err_true[ok_true])}
+    t_rep = np.round(replayed.t_s, 6)  # the CSV's time_s has 6 decimals, its velocities 9 digits
+    if len(t_rep) == len(t) and np.array_equal(t_rep, t):
+        i = j = np.arange(len(t))
+    else:  # by time: a live run that lost samples the capture has, or the other way round
+        _, i, j = np.intersect1d(t, t_rep, return_indices=True)
+    out["live_vs_replay_mps"] = float(np.abs(replayed.vel_ned[j] - vel[i]).max()) if len(i) else None
+    out["unmatched"] = int(len(t) + len(t_rep) - 2 * len(i))
     return out
 
 
@@ -145,7 +154,7 @@ def _rms(err: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))) if len(err) else None
 
 
-def hover_figures(rec: FlightRecord, res: SessionResult, folder: Path, cfg, result) -> dict:
+def hover_figures(rec: FlightRecord, res: SessionResult, cfg, result, data) -> dict:
     """The firmware's hover thrust, the steady-flight thrust, and the observer's learned one from
     the default prior and from priors 0.5x / 2x the reference, with the time to come within 10 %."""
     from . import real
@@ -170,7 +179,6 @@ def hover_figures(rec: FlightRecord, res: SessionResult, folder: Path, cfg, resu
     out["reference_source"] = out.get("firmware_source") if rec.firmware == "px4" else "steady-flight thrust"
     if not reference:
         return out
-    data = real.read_log(folder / "link.tlog")
     priors = {"default": cfg.hover_thrust} | {f"{f:g}x": f * reference for f in PRIOR_FACTORS}
     for name, prior in priors.items():
         cols, _ = real.run_flight(data.samples, dataclasses.replace(cfg, hover_thrust=float(prior)))
@@ -208,30 +216,43 @@ def _row(rec: FlightRecord, link: str, name: str) -> dict:
 
 
 def format_table(records: list[FlightRecord]) -> str:
-    """One line per flight and link: RMSE against truth of every estimator, the observer's ratio to
-    the best simple filter, against the EKF, near lift-off/touchdown, and the hover thrust."""
-    head = (f"{'flight':<28}{'link':>6}{'Hz':>6}{'live':>7}{'flight':>7}{'fd':>7}{'kf_cv':>7}{'savgol':>7}"
-            f"{'/best':>7}{'vs EKF':>8}{'/best':>7}{'max@lo':>7}{'max@td':>7}  hover (learned / reference)")
-    lines = ["RMSE (m/s) against the simulator's truth over the airborne window; vs EKF: the observer against "
-             "the autopilot's own velocity", head]
+    """Two tables: per flight and link, every estimator's RMSE against truth, the observer's ratio
+    to the best simple filter (truth and EKF), near lift-off / touchdown and live against replay;
+    per flight, the hover thrust learned from each prior against the firmware's."""
+    head = (f"{'flight':<26}{'link':>7}{'Hz':>6}{'live':>7}{'flight':>7}{'fd':>7}{'kf_cv':>7}{'savgol':>7}"
+            f"{'paper':>7}{'/best':>7}{'vs EKF':>8}{'/best':>7}{'max@lo':>7}{'max@td':>7}{'live-replay':>12}")
+    lines = ["RMSE (m/s) against the simulator's truth over the airborne window (vs EKF: the observer against "
+             "the autopilot's own velocity)", head]
     for rec in records:
         if not rec.ok:
-            lines.append(f"{rec.variation:<28}  FAILED: {rec.error}")
+            lines.append(f"{rec.variation:<26}  FAILED: {rec.error}")
             continue
         for link in ("native", "2hz"):
-            fl, fd, kf, sg = (_row(rec, link, n) for n in ("flight", "fd", "kf_cv", "savgol"))
+            fl, fd, kf, sg, pa = (_row(rec, link, n) for n in ("flight", "fd", "kf_cv", "savgol", "paper"))
             if not fl:
                 continue
-            live = rec.live.get("rmse_truth_mps") if link == "native" else None
-            h = rec.hover
-            hover = (f"{_f(fl.get('hover_thrust_learned'))} / {_f(h.get('reference'))} ({h.get('reference_source')})"
-                     if link == "native" else "")
-            lines.append(f"{rec.variation:<28}{link:>6}{_f(fl.get('rate_hz'), '.1f'):>6}{_f(live):>7}"
-                         f"{_f(fl.get('rmse_truth_mps')):>7}{_f(fd.get('rmse_truth_mps')):>7}"
-                         f"{_f(kf.get('rmse_truth_mps')):>7}{_f(sg.get('rmse_truth_mps')):>7}"
-                         f"{_f(fl.get('ratio_to_best_simple_truth'), '.2f'):>7}{_f(fl.get('rmse_mps')):>8}"
+            native = link == "native"
+            lines.append(f"{rec.variation:<26}{link:>7}{_f(fl.get('rate_hz'), '.1f'):>6}"
+                         f"{_f(rec.live.get('rmse_truth_mps') if native else None):>7}"
+                         + "".join(f"{_f(r.get('rmse_truth_mps')):>7}" for r in (fl, fd, kf, sg, pa))
+                         + f"{_f(fl.get('ratio_to_best_simple_truth'), '.2f'):>7}{_f(fl.get('rmse_mps')):>8}"
                          f"{_f(fl.get('ratio_to_best_simple'), '.2f'):>7}{_f(fl.get('max_err_liftoff_mps'), '.2f'):>7}"
-                         f"{_f(fl.get('max_err_touchdown_mps'), '.2f'):>7}  {hover}")
+                         f"{_f(fl.get('max_err_touchdown_mps'), '.2f'):>7}"
+                         f"{_f(rec.live.get('live_vs_replay_mps') if native else None, '.1e'):>12}")
+    lines += ["", "hover thrust: the firmware's own, the thrust that held the vehicle up in steady flight, and the "
+              "observer's learned value from each prior (s: flight time to stay within 10 % of the reference)",
+              f"{'flight':<26}{'firmware':>10}{'steady':>8}  {'default prior':<20}{'0.5x':<20}{'2x':<20}"]
+    for rec in records:
+        if not rec.ok:
+            continue
+        h = rec.hover
+        cells = []
+        for name in ("default", "0.5x", "2x"):
+            p = h.get(f"prior_{name}")
+            cells.append("-" if not p else f"{_f(p['prior'], '.2f')}->{_f(p['learned'])} "
+                                            f"{_f(p['within_10pct_after_s'], '.0f')} s")
+        lines.append(f"{rec.variation:<26}{_f(h.get('firmware')):>10}{_f(h.get('steady_flight_thrust')):>8}  "
+                     + "".join(f"{c:<20}" for c in cells))
     return "\n".join(lines)
 
 

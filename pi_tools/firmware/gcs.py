@@ -82,6 +82,11 @@ class GroundStation:
         for t in self._threads:
             t.start()
 
+    def forget(self) -> None:
+        """Drop what was heard (the autopilot rebooted: nothing of the old boot holds)."""
+        with self._cv:
+            self.state = VehicleState()
+
     def close(self) -> None:
         self._stop.set()
         for t in self._threads:
@@ -104,8 +109,9 @@ class GroundStation:
             self._take(msg)
 
     def _take(self, msg) -> None:
-        name, st = msg.get_type(), self.state
+        name = msg.get_type()
         with self._cv:
+            st = self.state
             st.heard[name] = st.heard.get(name, 0) + 1
             t_ms = getattr(msg, "time_boot_ms", None)
             if t_ms is not None and name != "SET_POSITION_TARGET_LOCAL_NED":
@@ -175,6 +181,7 @@ class GroundStation:
                 self.wait(lambda s: cmd in s.acks, 1.0 * self.speedup, f"the answer to command {cmd}")
             except FlightError:
                 continue
+            self.log(f"command {cmd} {p}: result {self.state.acks[cmd]}")
             return self.state.acks[cmd]
         raise FlightError(f"command {cmd}: no answer after {tries} tries")
 
@@ -258,16 +265,21 @@ class GroundStation:
         self.arm()
         if self.kind == "px4":
             nan = float("nan")
-            self.command(M.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, nan)
+            result = self.command(M.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, nan)
         else:
-            self.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, height_m)
+            result = self.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, height_m)
+        if result != M.MAV_RESULT_ACCEPTED:
+            raise FlightError(f"the take-off command was refused (MAV_RESULT {result}; the autopilot said last: "
+                              f"{'; '.join(list(self.state.texts)[-3:])})")
         self.wait(lambda s: s.pos is not None and ground[2] - s.pos[2] >= height_m - 0.5, 60.0,
                   f"the take-off to {height_m:g} m")
         self.sleep(2.0)
         return ground
 
-    def fly(self, traj: Trajectory, origin: np.ndarray) -> None:
-        """Stream the trajectory (positions relative to ``origin``, NED) on the autopilot's clock."""
+    def fly(self, traj: Trajectory, origin: np.ndarray, abort: threading.Event | None = None) -> None:
+        """Stream the trajectory (positions relative to ``origin``, NED) on the autopilot's clock,
+        until it ends or ``abort`` is set."""
+        abort = abort or threading.Event()
         def send(sp) -> None:
             p, v, a = origin + sp.pos, sp.vel, sp.acc
             self.send("set_position_target_local_ned_send", 0, *self.target, M.MAV_FRAME_LOCAL_NED,
@@ -277,12 +289,12 @@ class GroundStation:
         if self.kind == "px4":  # OFFBOARD needs setpoints flowing before it is entered
             hold = traj.at(0.0)
             t_hold = self.now() + 1.0
-            while self.now() < t_hold:
+            while self.now() < t_hold and not abort.is_set():
                 send(hold)
                 time.sleep(period / self.speedup)
             self.set_mode(PX4_OFFBOARD)
         t0 = self.now()
-        while True:
+        while not abort.is_set():
             t = self.now() - t0
             send(traj.at(t))
             if t > traj.duration_s:

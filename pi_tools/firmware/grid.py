@@ -18,11 +18,12 @@ from dataclasses import dataclass, field
 # ArduCopter: legs up to 12 m/s need WPNAV_SPEED above its 10 m/s default; the rest is the SITL default.
 ARDUPILOT_COMMON = {"WPNAV_SPEED": 1200, "WPNAV_ACCEL": 300, "ANGLE_MAX": 4500}
 PX4_COMMON: dict[str, float] = {}
-TRUTH = {"ardupilot": "SIM_STATE", "px4": "HIL_STATE_QUATERNION"}
-TRUTH_HZ = 25.0
-# What each firmware streams on the companion port besides position, attitude and thrust: stopped
-# on a slow link (MAV_CMD_SET_MESSAGE_INTERVAL -1), as a radio would not carry them.
-PX4_EXTRA_STREAMS = ("ATTITUDE", "ODOMETRY", "GLOBAL_POSITION_INT")
+# What PX4's onboard link streams unasked at more than a few Hz that the daemon does not read:
+# stopped (a rate of -1: MAV_CMD_SET_MESSAGE_INTERVAL -1). At 1x it would not matter (about 370
+# frames/s); at the harness's 5x the daemon would parse 1850 a second beside a firmware that takes
+# a core, and lost a third of the datagrams in the kernel (measured: 12 of 30 positions a second).
+PX4_UNREAD_STREAMS = ("ATTITUDE", "ODOMETRY", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ALTITUDE", "DISTANCE_SENSOR",
+                      "SERVO_OUTPUT_RAW", "VFR_HUD", "POSITION_TARGET_LOCAL_NED", "GPS_RAW_INT")
 
 
 @dataclass(frozen=True)
@@ -46,16 +47,17 @@ class Variation:
         return {**common, **self.params}
 
     def rates(self) -> dict[str, float]:
-        """The daemon's --rate requests for this flight."""
-        truth = {TRUTH[self.firmware]: TRUTH_HZ, "EXTENDED_SYS_STATE": 2.0}
+        """The daemon's --rate requests for this flight (its --truth asks for the simulator's truth)."""
+        landed = {"EXTENDED_SYS_STATE": 2.0}
         hz = self.link_hz if self.link_hz is not None else (20.0 if self.firmware == "ardupilot" else None)
-        if hz is None:  # PX4's onboard link as it streams (positions 30 Hz, attitude 50-100 Hz, thrust 10 Hz)
-            return truth
+        if self.firmware == "ardupilot":  # its companion port streams only what is asked for
+            att = min(max(5.0 * hz, 4.0), 50.0) if hz is not None else 50.0
+            return {"LOCAL_POSITION_NED": hz or 20.0, "ATTITUDE": att, "ATTITUDE_TARGET": att, **landed}
+        off = {name: -1.0 for name in PX4_UNREAD_STREAMS}
+        if hz is None:  # PX4's own rates for what the daemon reads (positions 30 Hz, attitude 50, thrust 10)
+            return {**off, **landed}
         att = min(max(5.0 * hz, 4.0), 50.0)
-        if self.firmware == "ardupilot":
-            return {"LOCAL_POSITION_NED": hz, "ATTITUDE": att, "ATTITUDE_TARGET": att, **truth}
-        off = {name: -1.0 for name in PX4_EXTRA_STREAMS}
-        return {"LOCAL_POSITION_NED": hz, "ATTITUDE_QUATERNION": att, "ATTITUDE_TARGET": att, **off, **truth}
+        return {"LOCAL_POSITION_NED": hz, "ATTITUDE_QUATERNION": att, "ATTITUDE_TARGET": att, **off, **landed}
 
 
 def _ap(name: str, link_hz: float | None = None, frame: str = "+", **params: float) -> Variation:
@@ -92,8 +94,8 @@ def select(quick: bool = False, firmware: str | None = None, names: list[str] | 
     """The flights to fly: the quick set or the full grid, one firmware or both, or named ones."""
     pool = QUICK if quick else GRID
     out = [v for v in pool if firmware in (None, v.firmware)]
-    if names:
-        known = {v.name: v for v in GRID + QUICK}
+    if names:  # a name of the pool asked for (quick or full), else of the other one
+        known = {v.name: v for v in (GRID + QUICK if quick else QUICK + GRID)}
         missing = [n for n in names if n not in known]
         if missing:
             raise KeyError(f"unknown variation {missing[0]!r} (known: {', '.join(sorted(known))})")

@@ -181,14 +181,15 @@ class _Session:
         gcs = self.gcs
         assert gcs is not None and self.spec.restart_after_s is not None
         t_kill = gcs.now() + self.spec.restart_after_s
-        flying = threading.Thread(target=_quiet(gcs.fly), args=(traj, origin), daemon=True)
+        abort = threading.Event()
+        flying = threading.Thread(target=_quiet(gcs.fly), args=(traj, origin, abort), daemon=True)
         flying.start()
         gcs.wait(lambda s: s.t_s is not None and s.t_s >= t_kill, self.spec.restart_after_s + 5.0, "the kill time")
+        abort.set()  # no setpoint of this flight may reach the next boot
+        flying.join(timeout=5.0)
         self.mark("firmware killed")
         self.fw.stop()
-        flying.join(timeout=5.0)
-        gcs.state.t_s, gcs.state.pos, gcs.state.armed = None, None, False
-        gcs.state.heard.clear()
+        gcs.forget()
         self.boot()
         self.mark("firmware restarted")
         gcs.wait_ready()

@@ -81,7 +81,7 @@ class Source(ABC):
         self.queue_drops = 0
         self.queue_max = 0
         self.rates = RateMeter()
-        self.positions = 0  # position samples emitted (the rate report waits for the first)
+        self._last_position: float | None = None  # when the last position sample was emitted (monotonic)
 
     @abstractmethod
     async def open(self) -> None:
@@ -107,7 +107,7 @@ class Source(ABC):
         """Queue one item; when full, drop the oldest (counted) so memory and latency stay bounded."""
         rx = Received(item, time.perf_counter_ns() if arrival_ns is None else arrival_ns)
         if type(item) is PositionSample:
-            self.positions += 1
+            self._last_position = time.monotonic()
         q = self.queue
         if q.full():
             try:
@@ -123,21 +123,24 @@ class Source(ABC):
         self._emit(LinkEvent(kind, text, level, t_s))
 
     async def _report_rates(self, window_s: float) -> None:
-        """Log the rates the vehicle streams over ``window_s``; a window without a position (the
-        autopilot's estimator has none yet, e.g. EKF3's first 40 s) is reported again over the
-        first ``window_s`` once positions flow."""
+        """Log the rates the vehicle streams over ``window_s``; when positions were not flowing as
+        the window began (the autopilot's estimator has none yet, e.g. EKF3's first 40 s), once more
+        over ``window_s`` of positions flowing."""
         self.rates.rates()  # restart the measuring window
-        n0 = self.positions
+        flowing = self._positions_flowing()
         await asyncio.sleep(window_s)
         self._event("rates measured", f"vehicle streams over {window_s:g} s: {format_rates(self.rates.rates())}")
-        if self.positions > n0:
+        if flowing:
             return
-        while self.positions == n0:
+        while not self._positions_flowing():
             await asyncio.sleep(0.1)
         self.rates.rates()
         await asyncio.sleep(window_s)
         self._event("rates measured", f"vehicle streams over {window_s:g} s, positions flowing: "
                                       f"{format_rates(self.rates.rates())}")
+
+    def _positions_flowing(self, within_s: float = 1.0) -> bool:
+        return self._last_position is not None and time.monotonic() - self._last_position < within_s
 
     def __aiter__(self) -> Source:
         return self

@@ -36,7 +36,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from ..decode import MavlinkDecoder
 from ..epochs import REBOOT, REBOOT_BACK_S, REBOOT_CONFIRM, RebootDetector
-from ..samples import GroundTruth
+from ..samples import AttitudeSample, GroundTruth, PositionSample, ThrustSample
 from .base import Endpoint, EndpointError, Source
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,7 @@ LANDED_STATE_HZ = 2.0  # EXTENDED_SYS_STATE, requested beside the configured rat
 MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4 = 3, 12
 TRUTH_MESSAGE = {MAV_AUTOPILOT_ARDUPILOTMEGA: "SIM_STATE", MAV_AUTOPILOT_PX4: "HIL_STATE_QUATERNION"}
 AUTOPILOT_WAIT_S = 3.0  # how long the truth request waits for the vehicle's heartbeat (its autopilot)
-SILENCE_REREQUEST_S = 3.0  # after this long without the vehicle, ask for the rates again
+SILENCE_REREQUEST_S = 3.0  # after this long without telemetry from the vehicle, ask for the rates again
 ACK_TIMEOUT_S = 1.0
 ACK_TRIES = 3
 _MAV_RESULT = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
@@ -163,7 +163,7 @@ class PymavlinkSource(Source):
         self._closed = False
         self._last_seq: dict[tuple[int, int], int] = {}
         self._clock = RebootDetector(REBOOT_BACK_S, REBOOT_CONFIRM)  # the vehicle's clock (service.epochs)
-        self._last_heard = 0.0
+        self._last_telemetry = 0.0  # when the vehicle's last sample came (monotonic)
         self._connected = False
         self._known_others: set[int] = set()
         self._garbage_reported = 0.0
@@ -262,6 +262,7 @@ class PymavlinkSource(Source):
                 continue
             failures = 0
             self._transport = transport
+            self._connected = False  # a new connection: its peer may be a new process, asked again at first contact
             self._event("link", f"tcp connected to {ep.host}:{ep.port}")
             lost = await self._until_lost_or_silent(transport, proto)
             self._transport = None
@@ -423,7 +424,7 @@ class PymavlinkSource(Source):
                 self._event("other system", f"MAVLink from system {src} ignored (target is {target}); counted",
                             "warning")
             return
-        self._track(msg)
+        self._track(msg, isinstance(sample, _TIMED))
         if sample is not None:
             if not isinstance(sample, GroundTruth):
                 self._check_time(sample.t_s)
@@ -437,13 +438,16 @@ class PymavlinkSource(Source):
             self._event("reboot", f"autopilot time went back {last:.2f} -> {t:.2f} s: reboot", "warning", t)
             self._start_rate_requests("reboot")
 
-    def _track(self, msg) -> None:
-        """Per-vehicle bookkeeping: connection, lost frames, reboots, acks, measured rates."""
+    def _track(self, msg, telemetry: bool) -> None:
+        """Per-vehicle bookkeeping: connection, lost frames, reboots, acks, measured rates. A vehicle
+        heard without telemetry for ``SILENCE_REREQUEST_S`` (a firmware booted again streams only its
+        heartbeat until asked) is asked for the rates again, at most that often."""
         name = msg.get_type()
         self.rates.add(name)
         now = time.monotonic()
-        silent = self._connected and now - self._last_heard > SILENCE_REREQUEST_S
-        self._last_heard = now
+        silent = self._connected and now - self._last_telemetry > SILENCE_REREQUEST_S
+        if telemetry or silent:
+            self._last_telemetry = now
         key = (msg.get_srcSystem(), msg.get_srcComponent())
         seq = msg.get_seq()
         last = self._last_seq.get(key)
@@ -453,11 +457,11 @@ class PymavlinkSource(Source):
                 self.counts["sequence gaps (frames lost, or forged)"] += gap
         self._last_seq[key] = seq
         if not self._connected:
-            self._connected = True
+            self._connected, self._last_telemetry = True, now
             self._event("connected", f"vehicle: system {key[0]} ({self.describe()})")
             self._start_rate_requests("first contact")
         elif silent:
-            self._start_rate_requests("link back after silence")
+            self._start_rate_requests(f"no telemetry for {SILENCE_REREQUEST_S:g} s")
         if (name == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
                 and self._ack is not None and not self._ack.done()):
             self._ack.set_result(msg.result)
@@ -530,6 +534,9 @@ class PymavlinkSource(Source):
                 break
             await asyncio.sleep(0.1)
         return TRUTH_MESSAGE.get(self.decoder.autopilot)
+
+
+_TIMED = (PositionSample, AttitudeSample, ThrustSample)  # telemetry: what carries the autopilot's own time
 
 
 def _is_loopback(host: str) -> bool:

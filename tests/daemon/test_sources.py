@@ -349,3 +349,49 @@ def test_a_silent_tcp_connection_is_made_again(monkeypatch):
     n, links = asyncio.run(go())
     assert n == 2
     assert any("silent for" in t and "reconnecting" in t for t in links), links
+
+
+@pytest.mark.network
+def test_a_vehicle_heard_without_telemetry_is_asked_for_its_rates_again(monkeypatch):
+    """A firmware booted again streams only its heartbeat until asked: heartbeats alone do not
+    count as telemetry, so the rates are asked for again (at most every SILENCE_REREQUEST_S)."""
+    import service.sources.pymavlink_source as ps
+
+    monkeypatch.setattr(ps, "SILENCE_REREQUEST_S", 0.4)
+    local = free_udp_port()
+
+    async def go():
+        veh = Vehicle()
+        src = PymavlinkSource(parse_connect(f"udpout://127.0.0.1:{veh.port}"), local_port=local,
+                              rates_hz={"LOCAL_POSITION_NED": 30.0}, rate_report_s=0.2, landed_state_hz=0.0,
+                              heartbeat_s=0.1)
+        await src.open()
+        loop = asyncio.get_running_loop()
+        send = lambda m: loop.sock_sendto(veh.sock, veh.frame(m), ("127.0.0.1", local))
+        requests = []
+        try:
+            t_end = loop.time() + 2.0
+            k = 0
+            while loop.time() < t_end:
+                k += 1
+                if k < 5:  # telemetry at first, then the heartbeat only (a reboot before the rates are asked again)
+                    await send(veh.mav.local_position_ned_encode(1000 + 20 * k, 1.0, 2.0, -3.0, 0, 0, 0))
+                await send(veh.mav.heartbeat_encode(2, 12, 0, 0, 4))
+                try:
+                    for m in (await veh.recv(0.1))[0]:
+                        if m.get_type() == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                            requests.append(loop.time())
+                            await send(veh.mav.command_ack_encode(m.command, 0, 0, 0, 255, 191))
+                except TimeoutError:
+                    pass
+        finally:
+            await src.close()
+        items = []
+        while not src.queue.empty():
+            items.append(src.queue.get_nowait().item)
+        return requests, [i.text for i in items if isinstance(i, LinkEvent) and i.kind == "rates requested"]
+
+    requests, texts = asyncio.run(go())
+    assert texts[0].startswith("(first contact)")
+    assert any("no telemetry for 0.4 s" in t for t in texts[1:]), texts
+    assert 2 <= len(requests) <= 1 + 2.0 / 0.4 + 1, requests  # asked again, but not at every heartbeat

@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 from firmware_helpers import firmware_processes, flown
 
+from pi_tools.firmware.grid import PX4_UNREAD_STREAMS
 from pi_tools.firmware.session import SessionSpec
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 
-AP_RATES = {"LOCAL_POSITION_NED": 20.0, "ATTITUDE": 25.0, "ATTITUDE_TARGET": 25.0, "SIM_STATE": 25.0,
-            "EXTENDED_SYS_STATE": 2.0}
-PX4_RATES = {"HIL_STATE_QUATERNION": 25.0}
+AP_RATES = {"LOCAL_POSITION_NED": 20.0, "ATTITUDE": 25.0, "ATTITUDE_TARGET": 25.0, "EXTENDED_SYS_STATE": 2.0}
+PX4_RATES = {name: -1.0 for name in PX4_UNREAD_STREAMS}  # what the daemon does not read (grid.py says why)
 LISTENER_PORT = 14601
 
 
@@ -45,7 +45,7 @@ def speed_factor(f) -> float:
 @pytest.fixture(scope="module")
 def ardupilot(tmp_path_factory):
     spec = SessionSpec("ardupilot", "hop", speedup=5.0, rates=AP_RATES, mavlink_out_port=LISTENER_PORT,
-                       daemon_args=["--tlog", "link.tlog", "--link-timeout", "1"], timeout_s=180.0)
+                       daemon_args=["--truth", "--tlog", "link.tlog", "--link-timeout", "1"], timeout_s=180.0)
     return flown(spec, tmp_path_factory, "ardupilot")
 
 
@@ -62,7 +62,9 @@ def test_rates_are_requested_accepted_measured_and_reported(ardupilot):
     for name, hz in AP_RATES.items():
         if name != "EXTENDED_SYS_STATE":
             assert f"{name} {hz:g} Hz accepted" in requested, requested
-    measured = next(m for m in ardupilot.messages() if m.startswith("rates measured"))
+    assert "SIM_STATE 25 Hz accepted (the simulator's truth)" in requested, requested
+    # the first window closes before EKF3 has a position; the rates are measured again once positions flow
+    measured = next(m for m in ardupilot.messages() if m.startswith("rates measured") and "positions flowing" in m)
     got = float(re.search(r"LOCAL_POSITION_NED ([0-9.]+) Hz", measured).group(1))
     # the measured rate is per wall second: the autopilot's 20 Hz times its speed factor
     assert got / speed_factor(ardupilot) == pytest.approx(20.0, rel=0.2), (measured, speed_factor(ardupilot))
@@ -112,7 +114,8 @@ def test_no_process_outlives_the_sessions(ardupilot):
 
 @pytest.fixture(scope="module")
 def ardupilot_restarted(tmp_path_factory):
-    spec = SessionSpec("ardupilot", "hop", speedup=5.0, rates=AP_RATES, restart_after_s=4.0, timeout_s=240.0)
+    spec = SessionSpec("ardupilot", "hop", speedup=5.0, rates=AP_RATES, restart_after_s=4.0, daemon_args=["--truth"],
+                       timeout_s=240.0)
     return flown(spec, tmp_path_factory, "ardupilot-restart")
 
 
@@ -135,8 +138,8 @@ def test_the_firmware_killed_and_booted_again_mid_flight_loses_nothing(ardupilot
 
 @pytest.fixture(scope="module")
 def ardupilot_1hz(tmp_path_factory):
-    rates = {"LOCAL_POSITION_NED": 1.0, "ATTITUDE": 4.0, "SIM_STATE": 25.0, "EXTENDED_SYS_STATE": 1.0}
-    spec = SessionSpec("ardupilot", "hop", speedup=5.0, rates=rates, timeout_s=180.0)
+    rates = {"LOCAL_POSITION_NED": 1.0, "ATTITUDE": 4.0, "EXTENDED_SYS_STATE": 1.0}
+    spec = SessionSpec("ardupilot", "hop", speedup=5.0, rates=rates, daemon_args=["--truth"], timeout_s=180.0)
     return flown(spec, tmp_path_factory, "ardupilot-1hz")
 
 
@@ -153,26 +156,36 @@ def test_a_1hz_link_is_estimated_position_by_position(ardupilot_1hz):
 
 @pytest.fixture(scope="module")
 def px4(tmp_path_factory):
-    spec = SessionSpec("px4", "hop", speedup=5.0, rates=PX4_RATES, timeout_s=240.0)
+    spec = SessionSpec("px4", "hop", speedup=5.0, rates=PX4_RATES, daemon_args=["--truth"], timeout_s=300.0)
     return flown(spec, tmp_path_factory, "px4")
 
 
 def test_px4_truth_without_a_time_stamp_is_timed_and_scored(px4):
+    import json
+
+    from pyulog import ULog
+
     acc = px4.record("accuracy")
     assert acc["rmse_vs_truth_mps"] is not None and acc["rmse_vs_truth_mps"] < 2.0, acc
+    assert "HIL_STATE_QUATERNION" in (px4.folder / "daemon.log").read_text().split("truth: ")[-1].split("\n")[0]
     rows = csv_rows(px4.folder)
     truth = np.column_stack([rows["true_vn_mps"], rows["true_ve_mps"], rows["true_vd_mps"]])
     ok = np.isfinite(truth).all(axis=1)
     assert ok.mean() > 0.9
-    # the truth, timed by its arrival, agrees with the autopilot's own velocity where EKF2 has converged
-    ref = np.column_stack([rows["ref_vn_mps"], rows["ref_ve_mps"], rows["ref_vd_mps"]])
-    late = ok & (rows["time_s"] > rows["time_s"][0] + 10.0) & np.isfinite(ref).all(axis=1)
-    assert np.sqrt(np.mean(np.sum((truth[late] - ref[late]) ** 2, axis=1))) < 0.3
+    # PX4 1.15.4 sends HIL_STATE_QUATERNION with time_usec = 0: timed by its arrival, it must agree with
+    # the simulator's truth that PX4 logs with its own time stamps (its ULog), to well under the flight's speeds
+    ulg = ULog(json.loads(px4.result.files["firmware_logs"])[-1], ["vehicle_local_position_groundtruth"])
+    gt = ulg.data_list[0].data
+    t_gt = gt["timestamp"] * 1e-6
+    at = np.column_stack([np.interp(rows["time_s"], t_gt, gt[k]) for k in ("vx", "vy", "vz")])
+    moving = ok & (np.linalg.norm(truth, axis=1) > 0.3)
+    assert moving.sum() > 50
+    assert np.sqrt(np.mean(np.sum((truth[moving] - at[moving]) ** 2, axis=1))) < 0.05
 
 
 @pytest.fixture(scope="module")
 def px4_mavsdk(tmp_path_factory):
-    spec = SessionSpec("px4", "hop", speedup=5.0, rates=PX4_RATES, source="mavsdk", timeout_s=240.0)
+    spec = SessionSpec("px4", "hop", speedup=5.0, source="mavsdk", daemon_args=["--truth"], timeout_s=300.0)
     return flown(spec, tmp_path_factory, "px4-mavsdk")
 
 

@@ -110,6 +110,8 @@ def main(argv=None) -> int:
     fw.add_argument("--firmware", choices=("px4", "ardupilot"), help="fly one firmware only (default: both)")
     fw.add_argument("--variations", nargs="+", metavar="NAME", help="fly these variations only (names as printed)")
     fw.add_argument("--out", metavar="DIR", help="where the flights are kept (default build/firmware-flights/TIME)")
+    fw.add_argument("--jobs", type=_count, default=1, help="flights at once, each in its own namespace (default 1: "
+                                                          "PX4 SIH slows down when it shares the machine)")
     fw.add_argument("--json", action="store_true", help="print a JSON array, one object per flight, as the last line")
     fw.set_defaults(func=cmd_firmware)
     args = p.parse_args(argv)

@@ -76,13 +76,13 @@ def fly_and_score(v: Variation, out: Path, progress=None) -> FlightRecord:
     folder = out / v.name
     rec = FlightRecord(v.name, v.firmware, v.boot_params(), v.link_hz, v.plan, ok=False, folder=str(folder))
     c0 = time.monotonic()
-    say(f"{v.name}: flying ({v.firmware}, {v.plan}, x{v.speed:g})")
+    say(f"{v.name}: flying ({v.firmware}, {v.plan} plan, x{v.speed:g})")
     res = fly(spec_of(v), folder)
     rec.wall_s = time.monotonic() - c0
     if not res.ok:
         rec.error = res.error
         return rec
-    say(f"{v.name}: scoring")
+    say(f"{v.name}: flown in {rec.wall_s:.0f} s ({'ok' if res.ok else res.error}); scoring")
     try:
         score(rec, res, folder)
         rec.ok = True
@@ -274,10 +274,10 @@ def cmd_firmware(args) -> int:
     def progress(msg: str) -> None:
         print(f"  {time.perf_counter() - t0:6.1f} s  {msg}", file=sys.stderr, flush=True)
 
-    records = []
-    for i, v in enumerate(variations):
-        progress(f"[{i + 1}/{len(variations)}]")
-        records.append(fly_and_score(v, out, progress))
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:  # each flight in its own namespace: no shared port
+        records = list(pool.map(lambda v: fly_and_score(v, out, progress), variations))
     print(format_table(records))
     ok = sum(r.ok for r in records)
     print(f"\n{ok} of {len(records)} flights flown and scored in {time.perf_counter() - t0:.0f} s; flights in {out} "

@@ -7,8 +7,11 @@ that, 4-50 Hz, as telemetry radios group them; the simulator's truth always at 2
 0.6-1.5 (hover throttle from about 0.65 down to 0.26), steady and turbulent wind, GPS noise and a
 5 Hz GPS, and links at 1, 2, 5, 10 and 20 Hz; for PX4 SIH its airframe (``SIH_MASS``,
 ``SIH_T_MAX``: hover thrust 0.34-0.69; ``SIH_KDV``: drag) and the same link rates. PX4 1.15.4's
-SIH has no wind model (no parameter for one). ``QUICK`` is one flight of each firmware at its
-native rate and ArduCopter as a 2 Hz link.
+SIH has no wind model (no parameter for one). ArduCopter flies the full plan every time; PX4,
+whose SIH runs at 1-4.6x on this 2-core machine (measured; it needs 34 s of its own time before
+EKF2 gives an attitude), flies it once and the quick plan for its variations, to keep the grid
+under 30 minutes. ``QUICK`` is one flight of each firmware at its native rate and ArduCopter as a
+2 Hz link, on the quick plan.
 """
 
 from __future__ import annotations
@@ -64,8 +67,8 @@ def _ap(name: str, link_hz: float | None = None, frame: str = "+", **params: flo
     return Variation(f"ardupilot-{name}", "ardupilot", dict(params), frame, link_hz)
 
 
-def _px4(name: str, link_hz: float | None = None, **params: float) -> Variation:
-    return Variation(f"px4-{name}", "px4", dict(params), "+", link_hz)
+def _px4(name: str, link_hz: float | None = None, plan: str = "quick", **params: float) -> Variation:
+    return Variation(f"px4-{name}", "px4", dict(params), "+", link_hz, plan)
 
 
 GRID: tuple[Variation, ...] = (
@@ -77,7 +80,7 @@ GRID: tuple[Variation, ...] = (
     _ap("wind-8-turbulent", SIM_WIND_SPD=8.0, SIM_WIND_DIR=200.0, SIM_WIND_TURB=2.0),
     _ap("gps-noise", SIM_GPS_NOISE=1.0), _ap("gps-5hz", SIM_GPS_HZ=5.0),
     _ap("link-1hz", 1.0), _ap("link-2hz", 2.0), _ap("link-5hz", 5.0), _ap("link-10hz", 10.0),
-    _px4("sih"),
+    _px4("sih", plan="full"),
     _px4("mass-1.4", SIH_MASS=1.4), _px4("mass-0.7", SIH_MASS=0.7), _px4("tmax-7", SIH_T_MAX=7.0),
     _px4("drag-3x", SIH_KDV=3.0),
     _px4("link-1hz", 1.0), _px4("link-2hz", 2.0), _px4("link-5hz", 5.0), _px4("link-10hz", 10.0),

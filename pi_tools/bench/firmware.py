@@ -81,8 +81,9 @@ def fly_and_score(v: Variation, out: Path, progress=None) -> FlightRecord:
     rec.wall_s = time.monotonic() - c0
     if not res.ok:
         rec.error = res.error
+        say(f"{v.name}: FAILED after {rec.wall_s:.0f} s: {res.error}")
         return rec
-    say(f"{v.name}: flown in {rec.wall_s:.0f} s ({'ok' if res.ok else res.error}); scoring")
+    say(f"{v.name}: flown in {rec.wall_s:.0f} s; scoring")
     try:
         score(rec, res, folder)
         rec.ok = True

@@ -2,16 +2,18 @@
 
 One ``Variation`` is one flight: a firmware, its boot parameters, a plan, and the stream rates the
 daemon asks for on the companion port (``link_hz``: the position rate; attitude and thrust at 5x
-that, 4-50 Hz, as telemetry radios group them; the simulator's truth always at 25 Hz for scoring).
+that, 4-50 Hz, as telemetry radios group them; the daemon's --truth asks for the simulator's truth).
 ``GRID`` covers, for ArduCopter, every frame (+, x, hexa, octa), thrust scales ``SIM_ENGINE_MUL``
-0.6-1.5 (hover throttle from about 0.65 down to 0.26), steady and turbulent wind, GPS noise and a
-5 Hz GPS, and links at 1, 2, 5, 10 and 20 Hz; for PX4 SIH its airframe (``SIH_MASS``,
-``SIH_T_MAX``: hover thrust 0.34-0.69; ``SIH_KDV``: drag) and the same link rates. PX4 1.15.4's
-SIH has no wind model (no parameter for one). ArduCopter flies the full plan every time; PX4,
-whose SIH runs at 1-4.6x on this 2-core machine (measured; it needs 34 s of its own time before
-EKF2 gives an attitude), flies it once and the quick plan for its variations, to keep the grid
-under 30 minutes. ``QUICK`` is one flight of each firmware at its native rate and ArduCopter as a
-2 Hz link, on the quick plan.
+0.65-1.5 (at 0.6 its SITL sinks back onto the ground on take-off, "Potential Thrust Loss"), steady
+and turbulent wind, GPS noise and a 5 Hz GPS, and links at 1, 2, 5, 10 and 20 Hz; for PX4 SIH its
+airframe (``SIH_MASS``, ``SIH_T_MAX``: hover thrust 0.34-0.69; ``SIH_KDV``: drag) and the same link
+rates. PX4 1.15.4's SIH has no wind model (no parameter for one). ArduCopter flies the full plan
+every time; PX4, whose SIH runs at 1-4.6x on this 2-core machine (measured; it needs 34 s of its own
+time before EKF2 gives an attitude), flies it once and the quick plan for its variations, to keep
+the grid under 30 minutes. ``QUICK`` is one flight of each firmware at its native rate and
+ArduCopter as a 2 Hz link, on the quick plan. A heavy SIH vehicle (hover thrust over 0.55) takes
+off only with ``MPC_THR_HOVER`` near its hover thrust (from 0.5 at 0.59 it sat on the ground at
+thrust 1.0 for 80 s), so it gets one, as its owner's would be set.
 """
 
 from __future__ import annotations
@@ -68,13 +70,16 @@ def _ap(name: str, link_hz: float | None = None, frame: str = "+", **params: flo
 
 
 def _px4(name: str, link_hz: float | None = None, plan: str = "quick", **params: float) -> Variation:
+    hover = 9.81 * params.get("SIH_MASS", 1.0) / (4.0 * params.get("SIH_T_MAX", 5.0))
+    if hover > 0.55:  # a heavy SIH vehicle takes off only from near its hover thrust (MPC_THR_HOVER 0.5 at 0.59:
+        params.setdefault("MPC_THR_HOVER", round(hover, 2))  # thrust 1.0 for 80 s on the ground), as an owner's is set
     return Variation(f"px4-{name}", "px4", dict(params), "+", link_hz, plan)
 
 
 GRID: tuple[Variation, ...] = (
     _ap("quad+"),
     _ap("quad-x", frame="x"), _ap("hexa", frame="hexa"), _ap("octa", frame="octa"),
-    _ap("thrust-0.6", SIM_ENGINE_MUL=0.6), _ap("thrust-0.8", SIM_ENGINE_MUL=0.8),
+    _ap("thrust-0.65", SIM_ENGINE_MUL=0.65), _ap("thrust-0.8", SIM_ENGINE_MUL=0.8),
     _ap("thrust-1.25", SIM_ENGINE_MUL=1.25), _ap("thrust-1.5", SIM_ENGINE_MUL=1.5),
     _ap("wind-5", SIM_WIND_SPD=5.0, SIM_WIND_DIR=45.0),
     _ap("wind-8-turbulent", SIM_WIND_SPD=8.0, SIM_WIND_DIR=200.0, SIM_WIND_TURB=2.0),

@@ -62,7 +62,7 @@ def test_the_grid_covers_what_it_says_and_asks_for_its_link_rates():
     ap = [v for v in GRID if v.firmware == "ardupilot"]
     assert {v.frame for v in ap} == {"+", "x", "hexa", "octa"}
     muls = sorted(v.params["SIM_ENGINE_MUL"] for v in ap if "SIM_ENGINE_MUL" in v.params)
-    assert muls[0] <= 0.6 and muls[-1] >= 1.5
+    assert muls[0] <= 0.65 and muls[-1] >= 1.5
     assert any("SIM_WIND_TURB" in v.params for v in ap) and any("SIM_GPS_NOISE" in v.params for v in ap)
     assert {v.link_hz for v in GRID} >= {1.0, 2.0, 5.0, 10.0}
     slow = next(v for v in GRID if v.firmware == "px4" and v.link_hz == 2.0)

@@ -95,7 +95,9 @@ def main(argv=None) -> int:
 
     real = sub.add_parser("real", help="every estimator on real flight logs (default: ../shared/data/logs), "
                                        "velocity RMSE against the log's own velocity, natively and as a 2 Hz link")
-    real.add_argument("logs", nargs="*", metavar="LOG", help=".ulg / .tlog files (default: every public log)")
+    real.add_argument("logs", nargs="*", metavar="LOG", help=".ulg / .tlog files or folders of them (default: every "
+                                                             "public log; scripts/bench firmware's flights: "
+                                                             "build/firmware-flights/TIME/*)")
     real.add_argument("--json", action="store_true", help="print a JSON array, one object per (log, link, "
                                                           "estimator), as the last line")
     real.add_argument("--native-only", action="store_true", help="skip the 2 Hz link")

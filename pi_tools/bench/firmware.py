@@ -180,7 +180,8 @@ def hover_figures(rec: FlightRecord, res: SessionResult, cfg, result, data) -> d
     out["reference_source"] = out.get("firmware_source") if rec.firmware == "px4" else "steady-flight thrust"
     if not reference:
         return out
-    priors = {"default": cfg.hover_thrust} | {f"{f:g}x": f * reference for f in PRIOR_FACTORS}
+    # the priors 0.5x and 2x the reference, held to the observer's range of hover thrust (0.05..1)
+    priors = {"default": cfg.hover_thrust} | {f"{f:g}x": min(max(f * reference, 0.05), 1.0) for f in PRIOR_FACTORS}
     for name, prior in priors.items():
         cols, _ = real.run_flight(data.samples, dataclasses.replace(cfg, hover_thrust=float(prior)))
         hover = cfg.gravity / cols.weights[:, 0]

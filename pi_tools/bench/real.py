@@ -1192,10 +1192,15 @@ def cmd_real(args) -> int:
     import json
 
     t0 = time.perf_counter()
+    from service.replay.run import expand
+
     try:
-        paths = [Path(p) for p in args.logs] if args.logs else default_logs()
+        paths = expand(args.logs) if args.logs else default_logs()  # files, folders (the firmware flights'), globs
     except FileNotFoundError as exc:
         print(f"scripts/bench real: {exc}", file=sys.stderr)
+        return 2
+    if args.logs and not paths:
+        print(f"scripts/bench real: no .tlog or .ulg in {' '.join(args.logs)}", file=sys.stderr)
         return 2
     missing = [p for p in paths if not p.is_file()]
     if missing:

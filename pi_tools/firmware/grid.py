@@ -6,7 +6,7 @@ that, 4-50 Hz, as telemetry radios group them; the daemon's --truth asks for the
 ``GRID`` covers, for ArduCopter, every frame (+, x, hexa, octa), thrust scales ``SIM_ENGINE_MUL``
 0.65-1.5 (at 0.6 its SITL sinks back onto the ground on take-off, "Potential Thrust Loss"), steady
 and turbulent wind, GPS noise and a 5 Hz GPS, and links at 1, 2, 5, 10 and 20 Hz; for PX4 SIH its
-airframe (``SIH_MASS``, ``SIH_T_MAX``: hover thrust 0.34-0.69; ``SIH_KDV``: drag) and the same link
+airframe (``SIH_MASS``, ``SIH_T_MAX``: hover thrust 0.34-0.59; ``SIH_KDV``: drag) and the same link
 rates. PX4 1.15.4's SIH has no wind model (no parameter for one). ArduCopter flies the full plan
 every time; PX4, whose SIH runs at 1-4.6x on this 2-core machine (measured; it needs 34 s of its own
 time before EKF2 gives an attitude), flies it once and the quick plan for its variations, to keep
@@ -86,7 +86,7 @@ GRID: tuple[Variation, ...] = (
     _ap("gps-noise", SIM_GPS_NOISE=1.0), _ap("gps-5hz", SIM_GPS_HZ=5.0),
     _ap("link-1hz", 1.0), _ap("link-2hz", 2.0), _ap("link-5hz", 5.0), _ap("link-10hz", 10.0),
     _px4("sih", plan="full"),
-    _px4("mass-1.4", SIH_MASS=1.4), _px4("mass-0.7", SIH_MASS=0.7), _px4("tmax-7", SIH_T_MAX=7.0),
+    _px4("mass-1.2", SIH_MASS=1.2), _px4("mass-0.7", SIH_MASS=0.7), _px4("tmax-7", SIH_T_MAX=7.0),
     _px4("drag-3x", SIH_KDV=3.0),
     _px4("link-1hz", 1.0), _px4("link-2hz", 2.0), _px4("link-5hz", 5.0), _px4("link-10hz", 10.0),
 )

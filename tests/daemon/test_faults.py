@@ -208,5 +208,9 @@ def test_garbage_datagrams_mixed_into_the_stream():
     assert summary.ignored.get("system 42 (not the target)", 0) > 50
     assert "bad data" in collect.texts() and "system 42" in collect.texts()
     assert summary.estimator.get("reset: time went back (reboot)", 0) == 0
-    assert summary.estimates > 0.9 * 30 * 20.0 * 0.9
+    # counted against what arrived (a plant starved of CPU sends fewer: 465 of 486 once under load), not
+    # against the wall clock: the garbage costs no position that reached the estimator
+    delivered = summary.samples["PositionSample"]
+    assert delivered > 100 and summary.queue_drops == 0
+    assert summary.estimates >= 0.98 * delivered, (summary.estimates, delivered, summary.estimator)
     assert err is not None and err < 0.25

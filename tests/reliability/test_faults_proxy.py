@@ -10,12 +10,18 @@ long case: ``PI_OBSERVER_OUTAGE_S=60 pytest tests/reliability/test_faults_proxy.
 from __future__ import annotations
 
 import os
+import struct
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from faultproxy import FaultProxy, epochs, fly, free_udp_port, plant, recovery_s, rmse_between, run_with
+
+from service.estimates import EstimateColumns
+from service.estimator import Estimator
+from service.sources.tlog_capture import TlogCapture
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
@@ -181,16 +187,41 @@ def test_autopilot_clock_jump(jump_s):
     assert rec <= RECOVER_S
 
 
+def _first_vehicle_alone(capture: Path) -> EstimateColumns:
+    """The estimates of the frames the daemon received from system 1 alone (its capture of the
+    link with the other system's frames taken out), through a fresh Estimator as replay runs it."""
+    from pymavlink import mavutil
+
+    from service.replay.tlog_reader import TlogSource
+
+    alone = capture.with_name("alone.tlog")
+    log = mavutil.mavlink_connection(str(capture), dialect="ardupilotmega")
+    with open(alone, "wb") as out:
+        while (m := log.recv_match()) is not None:
+            if m.get_type() != "BAD_DATA" and m.get_srcSystem() == 1:
+                out.write(struct.pack(">Q", int(round(m._timestamp * 1e6))) + m.get_msgbuf())
+    est = Estimator(deferred=True)
+    for sample in TlogSource(alone):
+        est.push(sample)
+    return est.flush()
+
+
 @pytest.mark.parametrize("delay_s, target", [(1.0, None), (-1.0, 1)],
                          ids=["second-heard-later-auto-target", "second-heard-first-target-1"])
-def test_second_vehicle_changes_nothing(clean, delay_s, target):
+def test_second_vehicle_changes_nothing(tmp_path, delay_s, target):
     """Auto target locks onto the first autopilot heard; with the second vehicle heard first the
-    service must be told the target (source.target_system), and then nothing changes either."""
-    _, summary, sink, counts = _flight(second=(9, "aggressive", delay_s), target_system=target)
-    base = clean[0].estimates
+    service must be told the target (source.target_system), and then nothing changes either: the
+    first vehicle's estimates are those its own frames give without the second's (its frames as the
+    daemon received them, from its capture of the link: what a loaded machine dropped, it dropped
+    for both)."""
+    capture = tmp_path / "link.tlog"
+    _, summary, sink, counts = _flight(second=(9, "aggressive", delay_s), target_system=target,
+                                       capture=TlogCapture(capture, fsync=False))
     assert counts["second vehicle"] > 1000
     assert summary.ignored.get("system 2 (not the target)", 0) > 1000
+    base = _first_vehicle_alone(capture)
     got = sink.estimates
+    assert len(got) > 1000
     assert np.array_equal(base.t_s, got.t_s), "the second vehicle changed which estimates the first one got"
     dv = float(np.max(np.abs(base.vel_ned - got.vel_ned)))
     dw = float(np.max(np.abs(base.weights - got.weights)))

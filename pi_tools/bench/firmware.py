@@ -111,6 +111,7 @@ def score(rec: FlightRecord, res: SessionResult, folder: Path) -> None:
     data = real.read_log(tlog)
     replayed, _ = real.run_flight(data.samples, cfg)
     rec.live = score_live(folder / "estimates.csv", result.windows, replayed)
+    rec.live["queue_drops"] = _daemon_summary(folder / "daemon.log").get("queue_drops")
     rec.hover = hover_figures(rec, res, cfg, result, data)
 
 
@@ -148,6 +149,18 @@ def score_live(csv: Path, windows, replayed) -> dict:
         _, i, j = np.intersect1d(t, t_rep, return_indices=True)
     out["live_vs_replay_mps"] = float(np.abs(replayed.vel_ned[j] - vel[i]).max()) if len(i) else None
     out["unmatched"] = int(len(t) + len(t_rep) - 2 * len(i))
+    return out
+
+
+def _daemon_summary(log: Path) -> dict:
+    """The daemon's own summary record (its JSON log's last "summary" line); {} without one."""
+    out: dict = {}
+    for line in log.read_text(errors="replace").splitlines() if log.is_file() else []:
+        if line.startswith("{") and '"msg": "summary"' in line:
+            try:
+                out = json.loads(line)
+            except json.JSONDecodeError:
+                pass
     return out
 
 
@@ -222,9 +235,11 @@ def format_table(records: list[FlightRecord]) -> str:
     to the best simple filter (truth and EKF), near lift-off / touchdown and live against replay;
     per flight, the hover thrust learned from each prior against the firmware's."""
     head = (f"{'flight':<26}{'link':>7}{'Hz':>6}{'live':>7}{'flight':>7}{'fd':>7}{'kf_cv':>7}{'savgol':>7}"
-            f"{'paper':>7}{'/best':>7}{'vs EKF':>8}{'/best':>7}{'max@lo':>7}{'max@td':>7}{'live-replay':>12}")
+            f"{'paper':>7}{'/best':>7}{'vs EKF':>8}{'/best':>7}{'max@lo':>7}{'max@td':>7}{'live-replay':>12}"
+            f"{'drops':>6}")
     lines = ["RMSE (m/s) against the simulator's truth over the airborne window (vs EKF: the observer against "
-             "the autopilot's own velocity)", head]
+             "the autopilot's own velocity; live-replay: the largest velocity difference between the daemon's "
+             "estimates and the capture's replay; drops: samples the daemon's queue dropped)", head]
     for rec in records:
         if not rec.ok:
             lines.append(f"{rec.variation:<26}  FAILED: {rec.error}")
@@ -240,7 +255,8 @@ def format_table(records: list[FlightRecord]) -> str:
                          + f"{_f(fl.get('ratio_to_best_simple_truth'), '.2f'):>7}{_f(fl.get('rmse_mps')):>8}"
                          f"{_f(fl.get('ratio_to_best_simple'), '.2f'):>7}{_f(fl.get('max_err_liftoff_mps'), '.2f'):>7}"
                          f"{_f(fl.get('max_err_touchdown_mps'), '.2f'):>7}"
-                         f"{_f(rec.live.get('live_vs_replay_mps') if native else None, '.1e'):>12}")
+                         f"{_f(rec.live.get('live_vs_replay_mps') if native else None, '.1e'):>12}"
+                         f"{(rec.live.get('queue_drops') if native else None) or '-':>6}")
     lines += ["", "hover thrust: the firmware's own, the thrust that held the vehicle up in steady flight, and the "
               "observer's learned value from each prior (s: flight time to stay within 10 % of the reference)",
               f"{'flight':<26}{'firmware':>10}{'steady':>8}  {'default prior':<20}{'0.5x':<20}{'2x':<20}"]

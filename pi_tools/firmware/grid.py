@@ -45,7 +45,9 @@ class Variation:
 
     @property
     def speed(self) -> float:
-        return self.speedup or (10.0 if self.firmware == "ardupilot" else 5.0)
+        """ArduCopter 5x: at 10x its 150 frames a second of its own time were 1500 of the wall's, more
+        than the daemon parses beside it (its queue dropped 24 and 303 in two flights of 25)."""
+        return self.speedup or 5.0
 
     def boot_params(self) -> dict[str, float]:
         common = ARDUPILOT_COMMON if self.firmware == "ardupilot" else PX4_COMMON
@@ -57,7 +59,7 @@ class Variation:
         hz = self.link_hz if self.link_hz is not None else (20.0 if self.firmware == "ardupilot" else None)
         if self.firmware == "ardupilot":  # its companion port streams only what is asked for
             att = min(max(5.0 * hz, 4.0), 50.0) if hz is not None else 50.0
-            return {"LOCAL_POSITION_NED": hz or 20.0, "ATTITUDE": att, "ATTITUDE_TARGET": att, **landed}
+            return {"LOCAL_POSITION_NED": hz or 20.0, "ATTITUDE_QUATERNION": att, "ATTITUDE_TARGET": att, **landed}
         off = {name: -1.0 for name in PX4_UNREAD_STREAMS}
         if hz is None:  # PX4's own rates for what the daemon reads (positions 30 Hz, attitude 50, thrust 10)
             return {**off, **landed}

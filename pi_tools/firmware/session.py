@@ -124,6 +124,19 @@ class _Session:
             self.daemon = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         self.say(f"daemon pid {self.daemon.pid}: {' '.join(cmd)}")
 
+    def _wait_for_daemon(self, wall_s: float = 60.0) -> None:
+        """Until the daemon hears the vehicle (its log says so): a flight it joins late has no ground
+        phase and no take-off to score."""
+        log = self.dir / "daemon.log"
+        t_end = time.monotonic() + wall_s
+        while time.monotonic() < t_end:
+            if log.is_file() and '"telemetry flowing"' in log.read_text(errors="replace"):
+                return
+            if self.daemon is not None and self.daemon.poll() is not None:
+                raise RuntimeError(f"the daemon exited ({self.daemon.returncode}) before it heard the vehicle")
+            time.sleep(0.2)
+        raise RuntimeError(f"the daemon heard no telemetry within {wall_s:g} s")
+
     def stop_daemon(self) -> None:
         d = self.daemon
         if d is None or d.poll() is not None:
@@ -158,6 +171,8 @@ class _Session:
         self.mark("boot")
         gcs.wait_ready()
         self.mark("estimator ready")
+        if spec.daemon:
+            self._wait_for_daemon()
         origin = gcs.takeoff(plan.takeoff_m)
         self.mark("airborne")
         traj = Trajectory(plan)

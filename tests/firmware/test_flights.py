@@ -69,7 +69,7 @@ def test_the_grid_covers_what_it_says_and_asks_for_its_link_rates():
     r = slow.rates()
     assert r["LOCAL_POSITION_NED"] == 2.0 and r["ATTITUDE_QUATERNION"] == 10.0 and r["ATTITUDE"] == -1.0
     assert next(v for v in GRID if v.name == "ardupilot-quad+").rates()["LOCAL_POSITION_NED"] == 20.0
-    assert next(v for v in GRID if v.name == "ardupilot-link-1hz").rates()["ATTITUDE"] == 5.0
+    assert next(v for v in GRID if v.name == "ardupilot-link-1hz").rates()["ATTITUDE_QUATERNION"] == 5.0
     assert [v.firmware for v in select(quick=True)] == [v.firmware for v in QUICK]
     assert all(v.firmware == "px4" for v in select(firmware="px4"))
     with pytest.raises(KeyError, match="unknown variation"):

@@ -25,7 +25,7 @@ from pi_tools.firmware.session import SessionSpec
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 
-AP_RATES = {"LOCAL_POSITION_NED": 20.0, "ATTITUDE": 25.0, "ATTITUDE_TARGET": 25.0, "EXTENDED_SYS_STATE": 2.0}
+AP_RATES = {"LOCAL_POSITION_NED": 20.0, "ATTITUDE_QUATERNION": 25.0, "ATTITUDE_TARGET": 25.0, "EXTENDED_SYS_STATE": 2.0}
 PX4_RATES = {name: -1.0 for name in PX4_UNREAD_STREAMS}  # what the daemon does not read (grid.py says why)
 LISTENER_PORT = 14601
 
@@ -138,7 +138,7 @@ def test_the_firmware_killed_and_booted_again_mid_flight_loses_nothing(ardupilot
 
 @pytest.fixture(scope="module")
 def ardupilot_1hz(tmp_path_factory):
-    rates = {"LOCAL_POSITION_NED": 1.0, "ATTITUDE": 4.0, "EXTENDED_SYS_STATE": 1.0}
+    rates = {"LOCAL_POSITION_NED": 1.0, "ATTITUDE_QUATERNION": 4.0, "EXTENDED_SYS_STATE": 1.0}
     spec = SessionSpec("ardupilot", "hop", speedup=5.0, rates=rates, daemon_args=["--truth"], timeout_s=180.0)
     return flown(spec, tmp_path_factory, "ardupilot-1hz")
 

@@ -25,11 +25,12 @@ the recorder's stamp in a tlog; NaN where unknown). The rules that span messages
 - the autopilot (HEARTBEAT ``autopilot``): ArduPilot's ATTITUDE_TARGET.thrust is the throttle
   before angle boost, read as the motors' collective (``ardupilot_collective``); PX4's is already
   the collective;
-- truth without a time (SIM_STATE, SIMSTATE; HIL_STATE_QUATERNION with ``time_usec`` 0, as PX4
+- truth velocity without a time (SIM_STATE; HIL_STATE_QUATERNION with ``time_usec`` 0, as PX4
   1.15 sends it) is timed by its arrival, mapped onto the autopilot clock through the timed
   frames of the vehicle (``_clock_map``, ``_arrival_time``: the latest timed frame and the
   measured rate of the autopilot clock against the arrival clock, the simulator may run N x
-  faster than the wall clock); without an arrival time, the latest autopilot time.
+  faster than the wall clock); without an arrival time, the latest autopilot time. SIMSTATE
+  (positions, differentiated into truth) takes the latest autopilot time.
 
 Everything ignored is counted by reason (``ignored``, in order of first occurrence). No I/O.
 """
@@ -465,7 +466,11 @@ def _decode(msgid, sysid, row, t_over, arrival, r0, r30, r31, r32, r33, r83, r10
                 out[T_SEQ], out[T_T] = j, tt
                 n[3] += 1
         elif m == 164:
-            ts = _arrival_time(st, arrival[j])
+            # SIMSTATE's positions are differentiated (SimstateTruth): a time off by 1 ms is 0.1 m/s
+            # at 27 m/s and 4 Hz, so it takes the latest timed frame's time (sent in the same loop),
+            # not its arrival, whose jitter is the recorder's (the quadplane tlog: the non-causal
+            # Savitzky-Golay against this truth 0.071 m/s, against arrival-timed truth 0.134)
+            ts = st[S_TIME]
             if math.isnan(ts) or st[S_HAS_ORIGIN] == 0:
                 why[j] = W_SIM
             else:

@@ -212,5 +212,10 @@ def test_garbage_datagrams_mixed_into_the_stream():
     # against the wall clock: the garbage costs no position that reached the estimator
     delivered = summary.samples["PositionSample"]
     assert delivered > 100 and summary.queue_drops == 0
-    assert summary.estimates >= 0.98 * delivered, (summary.estimates, delivered, summary.estimator)
+    # every delivered position is estimated, or skipped as a repeat (a plant starved of CPU sends its
+    # held sensor reading again: 12 of 590 once under load); no other reason may take one
+    skipped = {k: v for k, v in summary.estimator.items() if k.startswith("skipped")}
+    repeats = skipped.pop("skipped: repeated position (held between sensor updates)", 0)
+    assert not skipped and summary.estimates + repeats == delivered, (summary.estimates, delivered, summary.estimator)
+    assert summary.estimates >= 0.9 * delivered, (summary.estimates, delivered)
     assert err is not None and err < 0.25

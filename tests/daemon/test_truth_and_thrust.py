@@ -178,6 +178,28 @@ def test_sim_state_is_preferred_over_simstate_in_replay(tmp_path):
             assert rep.truth_source.startswith("SIMSTATE")
 
 
+def test_simstate_positions_take_the_latest_timed_frames_time(tmp_path):
+    """SIMSTATE's positions are differenced into truth, so their relative times must be exact: each
+    takes the time of the latest timed frame (sent in the same loop), never its arrival mapped past it
+    (the recorder's jitter: on the public quadplane tlog it doubled the truth's noise)."""
+    items, _ = stream(ARDUPILOT, 5.0, seconds=10.0)
+    recs = [(us + 1, mav2.MAVLink_simstate_message(0, 0, 0, 0, 0, 0, 0, 0, 0, int(HOME[0] * 1e7),
+                                                    int(HOME[1] * 1e7 + 10 * k)))
+            for k, (us, m) in enumerate(items) if m.get_type() == "SIM_STATE"]
+    recs = sorted(recs + [r for r in items if r[1].get_type() != "SIM_STATE"], key=lambda r: r[0])
+    path = tmp_path / "simstate.tlog"
+    with TlogWriter(path) as w:
+        for us, frame in _frames(recs):
+            w.write(us, frame)
+    src = TlogSource(path)
+    for _ in src:
+        pass
+    t = np.concatenate(src.simstate.t)
+    assert len(t) > 200
+    # the timed bursts are every 20 ms from 40 s; each SIMSTATE came 7 ms of autopilot time after one
+    assert np.abs(t - 40.0 - np.round((t - 40.0) / 0.02) * 0.02).max() < 1e-9
+
+
 # --- ArduPilot's ATTITUDE_TARGET -------------------------------------------------------------------
 def q_tilt(deg: float, yaw_deg: float = 30.0) -> list[float]:
     """A target attitude: a yaw, then a roll of ``deg`` (the tilt), scalar first."""

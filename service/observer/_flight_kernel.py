@@ -88,6 +88,7 @@ LEAD_ODDS = -4.0  # the physics model's log-odds when it starts on the ground (w
 V_PIN = 0.05  # m/s: how still a vehicle on the ground is taken to be
 V_REST = 0.3  # m/s: slower than this, without thrust, the vehicle may be sitting on the ground
 NOISE_WARMUP = 25  # second differences before the noise estimate replaces its prior (and outliers are judged)
+JUMP_ACC = 30.0  # m/s^2: a raw second difference over this (3 g) before then is a position jump, not flight
 V_LOST = 20.0  # m/s: the most velocity a lost track can have missed (two outliers further apart are bad positions)
 MAX_REJECT_S = 5.0  # a run of bad positions longer than this is believed (whatever it says)
 A_MAX = 10.0  # m/s^2 of acceleration the model did not predict: more (1 g) is a bad position, not flight
@@ -115,6 +116,7 @@ FlightState = namedtuple("FlightState", [
     "R",  # (N, 3) position-noise variance per axis (estimated)
     "rstat",  # (N, 3, 2, 4) second-difference statistics (compensated, raw) x (c0, c1, c2, n)
     "zhist",  # (N, 3, 2, 2) the last two normalised second differences per statistic
+    "zbuf",  # (N, 3, 2, NOISE_WARMUP) the first normalised second differences (the robust start)
     "yhist",  # (N, 3, 2) the two positions before the current one
     "thist",  # (N, 2) their times
     "jhist",  # (N, 3, 2) the model's (I, J) over the previous interval
@@ -205,6 +207,7 @@ def state_views(f, b, g, N, n, borrow):
         logq=_take(f, o, F, (N, 3, 2), borrow), logd=_take(f, o, F, (N, 3), borrow),
         lf=_take(f, o, F, (N, 3, 2, 2), borrow), R=_take(f, o, F, (N, 3), borrow),
         rstat=_take(f, o, F, (N, 3, 2, 4), borrow), zhist=_take(f, o, F, (N, 3, 2, 2), borrow),
+        zbuf=_take(f, o, F, (N, 3, 2, NOISE_WARMUP), borrow),
         yhist=_take(f, o, F, (N, 3, 2), borrow), thist=_take(f, o, F, (N, 2), borrow),
         jhist=_take(f, o, F, (N, 3, 2), borrow), acc=_take(f, o, F, (N, 3, 2), borrow),
         nhist=_take(g, o, G, (N,), borrow), pend=_take(b, o, B, (N, 3), borrow), pend_nu=_take(f, o, F, (N, 3), borrow),
@@ -1015,14 +1018,44 @@ def _rls_update(st, i, lo, hi, prm, wk):
 
 # ----------------------------------------------------------------------------- 5. noise
 @njit(cache=True)
+def _robust_start(rs, zb):
+    """The statistics (c0, c1, c2) of the first NOISE_WARMUP normalised second differences, leaving
+    out those over 5 robust stds (1.4826 x their median |z|) and every lag product with one: a
+    position jump among the first samples (an EKF resetting on the ground) is no noise. A running
+    mean from the first sample took one 68 m reset for 2.7 m of noise, which decayed over minutes
+    (PX4 SIH, docs/observer.md sec. 4)."""
+    n = zb.size
+    lim = 5.0 * 1.4826 * np.median(np.abs(zb))
+    s0 = s1 = s2 = 0.0
+    n0 = n1 = n2 = 0
+    for k in range(n):
+        if abs(zb[k]) > lim:
+            continue
+        s0 += zb[k] * zb[k]
+        n0 += 1
+        if k >= 1 and abs(zb[k - 1]) <= lim:
+            s1 += zb[k] * zb[k - 1]
+            n1 += 1
+        if k >= 2 and abs(zb[k - 2]) <= lim:
+            s2 += zb[k] * zb[k - 2]
+            n2 += 1
+    rs[0] = s0 / max(n0, 1)
+    rs[1] = s1 / max(n1, 1)
+    rs[2] = s2 / max(n2, 1)
+
+
+@njit(cache=True)
 def _noise(st, i, y, t, accepted, h, prm):
     """Position-noise variance per axis from the second divided differences of the positions,
     raw and compensated by the model's own acceleration: white noise gives lag correlations
     (1, -2/3, 1/6), smooth motion (1, 1, 1) and white acceleration (1, 1/4, 0), so
-    (6/25)(c0 - 4 c1 + 3 c2) keeps the noise and cancels both (docs/observer.md sec. 3)."""
+    (6/25)(c0 - 4 c1 + 3 c2) keeps the noise and cancels both (docs/observer.md sec. 3).
+    True for a jump among the first positions (before outliers are judged): raw positions whose
+    second difference is over JUMP_ACC."""
+    jumped = False
     if not accepted:
         st.nhist[i] = 0
-        return
+        return jumped
     nh = st.nhist[i]
     if nh >= 2:
         t0, t1 = st.thist[i, 0], st.thist[i, 1]
@@ -1038,16 +1071,20 @@ def _noise(st, i, y, t, accepted, h, prm):
                     z = (D - Dm) / cn if s == 0 else D / cn
                     rs = st.rstat[i, a, s]
                     cnt = rs[3]
-                    if cnt >= 10.0:  # robust: a jump counts at most 5 running stds
-                        lim = 5.0 * np.sqrt(max(rs[0], 1e-30))
+                    z1 = st.zhist[i, a, s, 0]
+                    if cnt < NOISE_WARMUP:  # the first ones are kept, then judged together
+                        st.zbuf[i, a, s, int(cnt)] = z
+                        if cnt + 1.0 >= NOISE_WARMUP:
+                            _robust_start(rs, st.zbuf[i, a, s])
+                        if s == 1 and abs(D) > JUMP_ACC:
+                            jumped = True
+                    else:
+                        lim = 5.0 * np.sqrt(max(rs[0], 1e-30))  # robust: a jump counts at most 5 running stds
                         z = min(max(z, -lim), lim)
-                    alpha = max(1.0 / (cnt + 1.0), ka)
-                    z1, z2 = st.zhist[i, a, s, 0], st.zhist[i, a, s, 1]
-                    rs[0] += alpha * (z * z - rs[0])
-                    if cnt >= 1.0:
+                        alpha = max(1.0 / (cnt + 1.0), ka)
+                        rs[0] += alpha * (z * z - rs[0])
                         rs[1] += alpha * (z * z1 - rs[1])
-                    if cnt >= 2.0:
-                        rs[2] += alpha * (z * z2 - rs[2])
+                        rs[2] += alpha * (z * st.zhist[i, a, s, 1] - rs[2])
                     rs[3] = cnt + 1.0
                     st.zhist[i, a, s, 1] = z1
                     st.zhist[i, a, s, 0] = z
@@ -1064,6 +1101,7 @@ def _noise(st, i, y, t, accepted, h, prm):
     st.thist[i, 0] = st.thist[i, 1]
     st.thist[i, 1] = t
     st.nhist[i] = min(nh + 1, 2)
+    return jumped
 
 
 # ----------------------------------------------------------------------------- one position
@@ -1136,7 +1174,10 @@ def process_position(st, i, prow, in_rows, j0, j1, adapt, prm, d, lo, hi, wk, or
     # the noise statistics take accepted positions; rejected ones too when many are (the noise
     # level itself has changed: a new sensor, a worse fix)
     st.out_rate[i] += min(h / 5.0, 1.0) * ((1.0 if any_rej else 0.0) - st.out_rate[i])
-    _noise(st, i, y, t, (not any_rej) or st.out_rate[i] > 0.2, h, prm)
+    if _noise(st, i, y, t, (not any_rej) or st.out_rate[i] > 0.2, h, prm):
+        # a jump among the first positions (before outliers are judged) is in the filter bank's
+        # transient for seconds, which the regression would learn from: it restarts at rest
+        _restart_filters(st, i, t, wk.y_used, d.l, prm, wk)
     _write_output(st, i, y, False, wk, orow)
 
 

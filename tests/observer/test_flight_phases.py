@@ -71,3 +71,20 @@ def test_a_run_of_bad_positions_at_2hz_stays_bounded():
     assert err[bad].max() < 2.0, err[bad]
     assert err[k0 + 6:k0 + 40].max() < max(2.0 * clean[k0 + 6:k0 + 40].max(), 0.3), err[k0 + 4:k0 + 12]
     assert np.isfinite(W).all()
+
+
+def test_a_reset_among_the_first_positions_is_no_noise():
+    """PX4 SIH's EKF2 resets its position by 68 m on the ground just as the attitude starts: the
+    observer's first positions are before the reset. A jump among the first second differences is
+    left out of the noise estimate (a running mean took it for 2.7 m of noise, which still read 1 m
+    on the first fast leg 20 s later: there the physics model ran to 29 m/s with the vehicle at 9)."""
+    s = prepare(load_scenario("figure8"), [0], CASE["px4-10hz-ekf"], 60.0)
+    rows, ins, ptr = (a.copy() for a in s.events[0])
+    rows[:2, L.P_POS:L.P_POS + 2] += np.array([-8.0, 68.0])
+    clean, *_ = FlightObserver().run(*s.events[0])
+    out, *_ = FlightObserver().run(rows, ins, ptr)
+    late = s.t[0] > 10.0
+    est = np.median(out[late, L.O_NOISE:L.O_NOISE + 3], axis=0)
+    assert np.all(est < 3 * 0.0015), est
+    err = lambda o: np.sqrt(np.mean(np.sum((o[late, L.O_VEL:L.O_VEL + 3] - s.vel_true[0][late]) ** 2, axis=1)))
+    assert err(out) < 1.1 * err(clean) + 0.005, (err(out), err(clean))

@@ -195,4 +195,6 @@ PLANS = {
         Figure8(radius_m=10.0, speed_mps=5.0), Leg(north=-30.0, east=45.0, down=3.0, speed_mps=4.0), Hover(2.0))),
     # a short hop: take-off, one leg, landing
     "hop": Plan("hop", 5.0, (Hover(2.0), Leg(north=15.0, speed_mps=4.0), Hover(2.0))),
+    # a short dash: take-off, one fast leg (where an observer with a wrong model runs away), landing
+    "dash": Plan("dash", 5.0, (Hover(2.0), Leg(east=40.0, speed_mps=9.0), Hover(2.0))),
 }

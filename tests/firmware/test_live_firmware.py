@@ -156,7 +156,7 @@ def test_a_1hz_link_is_estimated_position_by_position(ardupilot_1hz):
 
 @pytest.fixture(scope="module")
 def px4(tmp_path_factory):
-    spec = SessionSpec("px4", "hop", speedup=5.0, rates=PX4_RATES, daemon_args=["--truth"], timeout_s=300.0)
+    spec = SessionSpec("px4", "dash", speedup=5.0, rates=PX4_RATES, daemon_args=["--truth"], timeout_s=300.0)
     return flown(spec, tmp_path_factory, "px4")
 
 
@@ -186,6 +186,16 @@ def test_px4_truth_without_a_time_stamp_is_timed_and_scored(px4):
     moving = ok & (np.linalg.norm(truth, axis=1) > 0.3)
     assert moving.sum() > 50
     assert np.sqrt(np.mean(np.sum((truth[moving] - at[moving]) ** 2, axis=1))) < 0.05
+
+
+def test_the_observer_holds_its_track_on_px4(px4):
+    """A 9 m/s leg, where PX4 SIH's drag needs 44 degrees of tilt: against the simulator's truth the
+    observer stays near the constant-velocity filter the daemon runs beside it. (It once ran to 29 m/s
+    there, 20x that filter, when EKF2's reset on the ground fell among its first positions and was
+    taken for noise; whether a reset falls there varies by boot, so the mechanism's own test is
+    tests/observer/test_flight_phases.py::test_a_reset_among_the_first_positions_is_no_noise.)"""
+    acc = px4.record("accuracy")
+    assert acc["rmse_vs_truth_mps"] < 1.5 * acc["kf_cv_rmse_vs_truth_mps"] + 0.05, acc
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ def _progress(done: int, total: int) -> None:
 def cmd_accuracy(args) -> int:
     from sitl_plant.scenario import ScenarioError, load_scenario
 
-    from .accuracy import CASES, format_table, json_rows, run_all
+    from .accuracy import CASES, format_table, json_rows, randomized_summary, run_all
 
     for name in args.scenarios or ():  # checked before any worker starts: one line, exit 2
         try:
@@ -32,12 +32,16 @@ def cmd_accuracy(args) -> int:
     if unknown:
         return usage_error("scripts/bench accuracy", f"--cases {unknown[0]}: unknown case (known: "
                                                      f"{', '.join(k.name for k in CASES)})")
+    if args.only_randomized and not args.randomized:
+        return usage_error("scripts/bench accuracy", "--only-randomized needs --randomized N")
     t0 = time.perf_counter()
     rows = run_all(args.scenarios, args.cases, seeds=args.seeds, duration_s=args.duration, jobs=args.jobs,
-                   progress=_progress)
+                   progress=_progress, randomized=args.randomized, bundled=not args.only_randomized)
     print(format_table(rows))
-    print(f"\n{len(rows)} rows; {args.seeds} seeds; RMSE after the first 20 s; ratios to the tuned "
-          f"constant-velocity KF and to the oracle KF; ran in {time.perf_counter() - t0:.0f} s")
+    print(f"\n{len(rows)} rows; {args.seeds} seeds (a randomized vehicle: one flight); RMSE after the first 20 s; "
+          f"ratios to the tuned constant-velocity KF and to the oracle KF; ran in {time.perf_counter() - t0:.0f} s")
+    if args.randomized:
+        print(randomized_summary(rows))
     if args.json:
         print(json.dumps(json_rows(rows)))
     return 0
@@ -70,6 +74,10 @@ def main(argv=None) -> int:
                    "ardupilot-2hz (default: all)")
     a.add_argument("--duration", type=positive_float, default=None, help="cut every scenario to this many seconds")
     a.add_argument("--jobs", type=_count, default=2, help="worker processes (default 2)")
+    a.add_argument("--randomized", type=int_in(0, None, "a count"), default=0, metavar="N",
+                   help="also N randomized vehicles (seeds 0..N-1: hover thrust, thrust curve, drag, controller, "
+                   "yaw, wind, sensors drawn; pi_tools/bench/randomized.py), one flight each")
+    a.add_argument("--only-randomized", action="store_true", help="the randomized vehicles alone")
     a.add_argument("--json", action="store_true", help="print a JSON array as the last line")
     a.set_defaults(func=cmd_accuracy)
     s = sub.add_parser("speed", help="observer steps per second, single and batched, and baselines per step")

@@ -37,7 +37,7 @@ from service.observer.flight import FlightConfig, FlightObserver
 from service.studies.paper_studies import settle_time
 from sitl_plant.profiles import get_profile
 from sitl_plant.scenario import Scenario, list_scenarios, load_scenario
-from sitl_plant.sensors import measure
+from sitl_plant.sensors import SensorConfig, measure
 from sitl_plant.sim import simulate
 
 WINDOW_S = 20.0  # convergence window excluded from the scores
@@ -60,6 +60,7 @@ class Case:
     rate_hz: float
     dropout: float = 0.0
     profile: str | None = None
+    sensors: SensorConfig | None = None  # the whole sensor setting (a randomized vehicle's), instead of the above
 
 
 CASES = (
@@ -151,7 +152,9 @@ def held(t_src: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def sensor_config(scenario: Scenario, case: Case):
-    """The SensorConfig of a case on a scenario: the profile's, or raw positions at noise and rate."""
+    """The SensorConfig of a case on a scenario: its own, the profile's, or raw positions at noise and rate."""
+    if case.sensors is not None:
+        return case.sensors
     if case.profile is not None:
         return dataclasses.replace(get_profile(case.profile).apply(scenario.sensors), dropout_prob=case.dropout)
     return dataclasses.replace(scenario.sensors, position_model="raw", pos_noise_m=case.noise_m,
@@ -237,10 +240,11 @@ def weight_figures(t: np.ndarray, W: np.ndarray) -> dict:
     }
 
 
-def evaluate(scenario_name: str, case: Case, seeds: list[int], duration_s: float | None = None,
+def evaluate(scenario: str | Scenario, case: Case, seeds: list[int], duration_s: float | None = None,
              flight_config: FlightConfig | None = None) -> list[dict]:
-    """All estimators on one scenario and case; one result dict per estimator."""
-    sc = load_scenario(scenario_name)
+    """All estimators on one scenario (a name or a Scenario) and case; one result dict per estimator."""
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    scenario_name = sc.name
     s = prepare(sc, seeds, case, duration_s)
     S = len(seeds)
     fcfg = flight_config or FlightConfig()  # the shipped defaults: nothing told about the case's noise
@@ -318,15 +322,36 @@ def evaluate(scenario_name: str, case: Case, seeds: list[int], duration_s: float
     return out
 
 
+RANDOM_CASE = "drawn"  # the case name of a randomized vehicle's rows (its sensors were drawn with it)
+
+
+def evaluate_vehicle(seed: int, duration_s: float | None = None) -> list[dict]:
+    """All estimators on randomized vehicle ``seed`` (``randomized.draw``), one flight; the rows carry
+    what was drawn (``vehicle``)."""
+    from .randomized import draw
+
+    v = draw(seed)
+    case = Case(RANDOM_CASE, v.sensors.pos_noise_m, v.sensors.pos_rate_hz, v.sensors.dropout_prob, sensors=v.sensors)
+    rows = evaluate(v.scenario, case, [0], duration_s)
+    for r in rows:
+        r["vehicle"] = dict(v.drawn, seed=seed, described=v.describe())
+    return rows
+
+
 def _job(args):
+    if args[0] == "random":
+        return evaluate_vehicle(args[1], args[2])
     return evaluate(*args)
 
 
-def run_all(scenarios=None, cases=None, seeds=5, duration_s=None, jobs: int = 2, progress=None) -> list[dict]:
-    """Every (scenario, case) pair, on a process pool; returns the rows in a stable order."""
+def run_all(scenarios=None, cases=None, seeds=5, duration_s=None, jobs: int = 2, progress=None,
+            randomized: int = 0, bundled: bool = True) -> list[dict]:
+    """Every (scenario, case) pair (``bundled``), then ``randomized`` drawn vehicles (seeds 0..N-1),
+    on a process pool; returns the rows in a stable order."""
     scenarios = list(scenarios or list_scenarios())
     cases = [c for c in CASES if cases is None or c.name in cases]
-    work = [(sc, c, list(range(seeds)), duration_s) for sc in scenarios for c in cases]
+    work: list[tuple] = [(sc, c, list(range(seeds)), duration_s) for sc in scenarios for c in cases] if bundled else []
+    work += [("random", k, duration_s) for k in range(randomized)]
     results = []
     if jobs > 1:
         from concurrent.futures import ProcessPoolExecutor
@@ -380,3 +405,18 @@ def format_table(rows: list[dict]) -> str:
 def json_rows(rows: list[dict]) -> list[dict]:
     """The --json form: the keys the issue names, plus the rest, with NaN as null."""
     return [json_safe(r) for r in rows]
+
+
+def randomized_summary(rows: list[dict], worst: int = 5) -> str:
+    """The randomized vehicles' figure: the flight observer over the tuned constant-velocity KF,
+    median and worst, and what the worst ones are."""
+    fl = sorted((r for r in rows if r["estimator"] == "flight" and "vehicle" in r), key=lambda r: -r["ratio_to_kf_cv"])
+    if not fl:
+        return "randomized vehicles: none"
+    ratio = np.array([r["ratio_to_kf_cv"] for r in fl])
+    lines = [f"randomized vehicles: {len(fl)}; flight / tuned constant-velocity KF: median {np.median(ratio):.2f}, "
+             f"worst {ratio.max():.2f}, over 1.0 on {int((ratio > 1.0).sum())}; the worst:"]
+    lines += [f"  {r['scenario']} {r['ratio_to_kf_cv']:.2f} ({r['rmse_mps']:.3f} m/s): {r['vehicle']['described']}"
+              for r in fl[:worst]]
+    return "\n".join(lines)
+

@@ -89,6 +89,9 @@ V_PIN = 0.05  # m/s: how still a vehicle on the ground is taken to be
 V_REST = 0.3  # m/s: slower than this, without thrust, the vehicle may be sitting on the ground
 NOISE_WARMUP = 25  # second differences before the noise estimate replaces its prior (and outliers are judged)
 JUMP_ACC = 30.0  # m/s^2: a raw second difference over this (3 g) before then is a position jump, not flight
+THR_AIR_S = 10.0  # s: memory of the thrust level in the air (the idle rule's reference besides the learned hover)
+GAP_INTERVALS = 3.0  # a gap is over gap_s and over this many typical intervals (a 1 Hz link is no gap every second)
+H_TYP_GAIN = 0.1  # per interval: the typical interval's update (each interval counted at most GAP_INTERVALS of it)
 V_LOST = 20.0  # m/s: the most velocity a lost track can have missed (two outliers further apart are bad positions)
 MAX_REJECT_S = 5.0  # a run of bad positions longer than this is believed (whatever it says)
 A_MAX = 10.0  # m/s^2 of acceleration the model did not predict: more (1 g) is a bad position, not flight
@@ -133,6 +136,8 @@ FlightState = namedtuple("FlightState", [
     "z_ground",  # (N,) ground level (down), tracked on the ground
     "climb",  # (N,) consecutive samples of climb evidence
     "lead",  # (N,) bool: on the ground but the detector says airborne (the physics model runs alongside)
+    "thr_air",  # (N,) the thrust setpoint's level in the air, low-passed over THR_AIR_S (0: none yet)
+    "h_typ",  # (N,) the typical interval between positions, s (0: none yet)
 ])
 
 Work = namedtuple("Work", [
@@ -215,6 +220,7 @@ def state_views(f, b, g, N, n, borrow):
         out_rate=_take(f, o, F, (N,), borrow), W=_take(f, o, F, (N, 6), borrow), Pw=_take(f, o, F, (N, 6, 6), borrow),
         res_rms=_take(f, o, F, (N, 3), borrow), z_ground=_take(f, o, F, (N,), borrow),
         climb=_take(g, o, G, (N,), borrow), lead=_take(b, o, B, (N,), borrow),
+        thr_air=_take(f, o, F, (N,), borrow), h_typ=_take(f, o, F, (N,), borrow),
     )
     return st, o
 
@@ -1147,7 +1153,9 @@ def process_position(st, i, prow, in_rows, j0, j1, adapt, prm, d, lo, hi, wk, or
         _write_output(st, i, y, True, wk, orow)
         return
     h = t - st.t[i]
-    gap = h > prm[GAP]
+    gap = h > prm[GAP] and h > GAP_INTERVALS * st.h_typ[i]
+    ht = st.h_typ[i]
+    st.h_typ[i] = h if ht <= 0.0 else ht + H_TYP_GAIN * (min(h, GAP_INTERVALS * ht) - ht)
     if gap:
         counts[C_RESTARTS] += 1
         frow[F_RESTARTED] = True
@@ -1167,7 +1175,17 @@ def process_position(st, i, prow, in_rows, j0, j1, adapt, prm, d, lo, hi, wk, or
         _restart_filters(st, i, t, wk.y_used, d.l, prm, wk)
     # adaptation: in the air, after the warm-up, no outlier, thrust not near idle (touching down), not
     # at rest without thrust
-    idle = thrust_valid(st, i, t, prm) and st.thrust[i] < prm[LAND_FRAC] * prm[GRAVITY] / st.W[i, 0]
+    # near idle: under a fraction of the hover thrust, the learned one or, where that is higher, the
+    # level the thrust has held in the air (a prior far above the vehicle's hover thrust must not
+    # make every sample of its flight look like a touchdown, which would never let it learn)
+    has_thrust = thrust_valid(st, i, t, prm)
+    if has_thrust and st.phase[i] == PHASE_AIR:
+        ta = st.thr_air[i]
+        st.thr_air[i] = st.thrust[i] if ta <= 0.0 else ta + min(h / THR_AIR_S, 1.0) * (st.thrust[i] - ta)
+    hover_ref = prm[GRAVITY] / st.W[i, 0]
+    if st.thr_air[i] > 0.0:
+        hover_ref = min(hover_ref, st.thr_air[i])
+    idle = has_thrust and st.thrust[i] < prm[LAND_FRAC] * hover_ref
     ok = (adapt and st.phase[i] == PHASE_AIR and st.since_start[i] >= prm[WARMUP] and not any_rej and not idle
           and not lifted and not gap and not rest)
     frow[F_ADAPTING] = _regress(st, i, 0.0 if (lifted or gap) else h, ok, d, lo, hi, prm, wk, orow)

@@ -272,6 +272,8 @@ class FlightObserver:
             st.logd[:] = 0.0
             st.res_rms[:] = 0.0
             st.t_thrust[:] = -np.inf
+            st.thr_air[:] = 0.0
+            st.h_typ[:] = 0.0
 
     def set_weights(self, W: np.ndarray) -> None:
         """Set W (N_WEIGHTS,) or (N, N_WEIGHTS), projected onto the bounds."""

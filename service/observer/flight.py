@@ -66,7 +66,7 @@ class FlightConfig:
     llr_max: float = 5.0
     model_switch_s: float = 5.0  # mean time between switches of the model weighting (IMM)
     innovation_gate_sigma: float = 5.0  # a position whose innovation exceeds this * sqrt(S) is an outlier
-    gap_s: float = 1.0  # a longer interval restarts the filter bank (the track goes on, weights are kept)
+    gap_s: float = 1.0  # a longer interval (and over 3 typical ones) restarts the filter bank (the track goes on)
     track_gap_s: float = 10.0  # a longer interval restarts the track too (velocity unknown)
     warmup_s: float = 3.0  # adaptation waits this long after a (re)start or lift-off for filter transients
     hover_thrust: float = 0.5  # prior: normalised thrust that holds hover (PX4's MPC_THR_HOVER)

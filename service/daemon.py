@@ -146,6 +146,7 @@ class Daemon:
         self.latency, self.latency_estimate, self.sink_ticks = Latency(), Latency(), Latency()
         self._written = False  # the sinks were given something since their last tick
         self.estimates = 0
+        self._changes_told = 0  # the estimator's airframe changes already told to logs and sinks
         self.link_losses = 0
         self.longest_outage_s = 0.0
         self.lost_since: float | None = None  # monotonic time of the last position before a loss
@@ -262,6 +263,12 @@ class Daemon:
             if self.estimator.counts[f"error: {type(exc).__name__}"] == 1:
                 log.exception("estimator error (logged once, counted)")
             return
+        if len(self.estimator.changes) > self._changes_told:
+            for e in self.estimator.changes[self._changes_told:]:
+                self._event(e.text(), "warning", e.t_s, kind="airframe change", weight=e.weight, old=round(e.old, 4),
+                            new=round(e.new, 4), hover_old=round(e.hover_old, 4), hover_new=round(e.hover_new, 4),
+                            z=round(e.z, 1))
+            self._changes_told = len(self.estimator.changes)
         if est is None:
             return
         self.estimates += 1

@@ -15,7 +15,10 @@ at its own time. Policy (docs/observer.md, "Reset policy"):
   position source changing, is a reboot/reset: the observer restarts (weights kept), counted (a
   reset also forgets the clock, so a run of stale positions before it does not carry over);
 - a gap longer than the flight observer's ``gap_s`` restarts its filters (counted there);
-- a sample the observer rejects (non-finite) is skipped and counted, the state untouched.
+- a sample the observer rejects (non-finite) is skipped and counted, the state untouched;
+- a changed airframe (observer/change.py: the thrust gain fitted over seconds departs from the
+  learned one) is kept in ``changes`` and counted, and the observer learns its gain afresh at the
+  position it was decided at (in replay too: a batch is run again up to it).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from .epochs import REBOOT_BACK_S, REBOOT_CONFIRM
 from .estimates import PAPER_WEIGHTS, EstimateColumns
 from .observer import layout as L
 from .observer.baselines import PaperQuadcopter
+from .observer.change import ChangeDetector, ChangeEvent
 from .observer.flight import _ERRORS as OBSERVER_ERRORS
 from .observer.flight import FlightConfig, FlightObserver
 from .sample_columns import SampleColumns
@@ -51,6 +55,8 @@ class Estimator:
                  reboot_confirm: int = REBOOT_CONFIRM):
         self.flight_config = flight or FlightConfig()
         self.observer = FlightObserver(self.flight_config)
+        self.detector = ChangeDetector()
+        self.changes: list[ChangeEvent] = []  # every airframe change decided, in order
         self.paper = PaperQuadcopter() if paper else None
         if not reboot_back_s > 0 or reboot_confirm < 1:
             raise ValueError(f"reboot_back_s must be > 0 and reboot_confirm >= 1, got {reboot_back_s}, "
@@ -170,7 +176,7 @@ class Estimator:
     def _step(self, out, s: PositionSample, prev_t: float | None) -> EstimateColumns:
         """Live: one used position through the observer now."""
         rows, ins, ptr, ref = out
-        o, flags, W = self.observer.run(rows, ins, ptr)
+        o, flags, W = self._observe(rows, ins, ptr)
         paper_v = paper_w = None
         if self.paper is not None:
             v, w = self._paper_step(s.t_s - prev_t if prev_t is not None else 0.5 * self.flight_config.gap_s, s)
@@ -188,8 +194,37 @@ class Estimator:
         base = np.cumsum([0] + [len(x[1]) for x in q[:-1]])
         ptr = np.concatenate([[0]] + [x[2][1:] + b for x, b in zip(q, base)])
         ref = np.concatenate([x[3] for x in q])
-        out, flags, W = self.observer.run(rows, ins, ptr)
+        out, flags, W = self._observe(rows, ins, ptr)
         return self._columns(rows, out, flags, W, ref)
+
+    def _observe(self, rows, ins, ptr):
+        """The observer over position rows (with their input rows), and the change detector over its
+        output: where a change is decided (row k) the observer relearns its gain before row k + 1, as
+        one call per position does live; a batch is run again from its start up to k for that."""
+        many = len(rows) > 1
+        if many:
+            snap, dstate, nev = self.observer.snapshot(), self.detector.state(), len(self.detector.events)
+        out, flags, W = self.observer.run(rows, ins, ptr)
+        timeout = self.flight_config.thrust_timeout_s
+        found = self.detector.feed(rows, ins, ptr, out, flags, W, timeout, first=True)
+        if not found:
+            return out, flags, W
+        k = found[0].row
+        if k < len(rows) - 1:  # the rows after it must see the relearnt gain: again up to k
+            self.observer.restore(snap)
+            self.detector.set_state(dstate)
+            del self.detector.events[nev:]
+            head = slice(0, k + 1)
+            out, flags, W = self.observer.run(rows[head], ins[:ptr[k + 1]], ptr[:k + 2])
+            found = self.detector.feed(rows[head], ins[:ptr[k + 1]], ptr[:k + 2], out, flags, W, timeout, first=True)
+        e = found[0]
+        self.observer.relearn_gain(e.new)
+        self.changes.append(e)
+        self.counts["airframe change"] += 1
+        if k == len(rows) - 1:
+            return out, flags, W
+        o2, f2, W2 = self._observe(rows[k + 1:], ins[ptr[k + 1]:], ptr[k + 1:] - ptr[k + 1])
+        return np.concatenate([out, o2]), np.concatenate([flags, f2]), np.concatenate([W, W2])
 
     def _columns(self, rows, out, flags, W, ref, paper_v=None, paper_w=None) -> EstimateColumns:
         """The one output of both modes; restarts the observer made itself (not at a start or a

@@ -23,7 +23,8 @@ setpoints, runs the ``PositionController`` and applies what PX4 does around the 
   flying PX4 idles the thrust at MPC_THR_MIN and resets the integrators; once landed the
   thrust is 0, and ``disarm_after_s`` (COM_DISARM_LAND) later the vehicle disarms.
 - Battery sag: the plant's thrust per unit setpoint falls by ``thrust_sag_per_min`` per minute
-  armed; the controller's integrator makes up for it, so the hover setpoint creeps up.
+  armed; the controller's integrator makes up for it, so the hover setpoint creeps up. A changed
+  airframe (``thrust_step_at_s``, ``thrust_step_factor``) multiplies it from then on.
 
 The detector's velocities are the true ones (PX4 uses EKF2's); rotation checks are left out.
 Programs other than ``mission`` start armed in the air and feed no descent velocity forward, so
@@ -261,8 +262,9 @@ class Commander:
         self.landed_state = LANDED_ON_GROUND if self.landed else _PHASE_STATE[self.phase]
         if self.armed:
             self.t_armed += self.dt
-            if self._sag:
-                scale = max(1.0 - self._sag * self.t_armed, 0.5)
+            step = self.pp.thrust_step_factor if 0.0 <= self.pp.thrust_step_at_s <= t else 1.0
+            if self._sag or step != 1.0:
+                scale = max(1.0 - self._sag * self.t_armed, 0.5) * step
                 pl.thrust_scale = scale
                 self.hover_thrust_true = hover_setpoint(self.pp, scale)
         return cmd

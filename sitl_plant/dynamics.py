@@ -109,6 +109,8 @@ class PlantParams:
     max_tilt_deg: float = 60.0  # the plant refuses attitude setpoints tilted further than this
     thr_mdl_fac: float = 0.0  # PX4 THR_MDL_FAC f: relative thrust = f u^2 + (1 - f) u (0 = linear)
     thrust_sag_per_min: float = 0.0  # battery sag: thrust per unit setpoint lost per minute armed
+    thrust_step_at_s: float = -1.0  # a changed airframe: from this time on (< 0: never) the thrust per
+    thrust_step_factor: float = 1.0  # unit setpoint is this times what it was (a payload, a weak motor)
     ground_z_m: float = 0.0  # NED down of the ground (home altitude = 0); used by the Simulation
     ground_friction: float = 0.8  # Coulomb friction coefficient of the ground contact
 

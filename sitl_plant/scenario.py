@@ -123,6 +123,7 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "plant.max_tilt_deg": (0.0, 89.0, True),
     "plant.thr_mdl_fac": (0.0, 1.0, False),
     "plant.thrust_sag_per_min": (0.0, 0.2, False),
+    "plant.thrust_step_factor": (0.2, 5.0, True),
     "plant.ground_friction": (0.0, None, False),
     "disturbances.gust_std_mps": (0.0, None, False),
     "disturbances.gust_tau_s": (0.0, None, True),

@@ -279,6 +279,27 @@ class FlightObserver:
         """Set W (N_WEIGHTS,) or (N, N_WEIGHTS), projected onto the bounds."""
         self.state.W[:] = np.clip(np.broadcast_to(np.asarray(W, dtype=float), (self.N, N_WEIGHTS)), self._lo, self._hi)
 
+    def snapshot(self) -> tuple:
+        """A copy of the whole state (to go back to with ``restore``)."""
+        return tuple(b.copy() for b in self._bufs) + (self.counters.counts.copy(), self.counters.steps)
+
+    def restore(self, snap: tuple) -> None:
+        """Back to a ``snapshot`` (the views of ``state`` stay valid: the buffers are copied into)."""
+        for b, c in zip(self._bufs, snap[:3]):
+            b[:] = c
+        self.counters.counts[:] = snap[3]
+        self.counters.steps = snap[4]
+
+    def relearn_gain(self, gain: float) -> None:
+        """A changed airframe (observer.change): the thrust gain starts again at ``gain`` with its
+        prior's uncertainty and no correlation with the other weights, so it learns the new vehicle in
+        seconds instead of the minutes its memory would take."""
+        st = self.state
+        st.W[:, 0] = np.clip(gain, self._lo[0], self._hi[0])
+        st.Pw[:, 0, :] = 0.0
+        st.Pw[:, :, 0] = 0.0
+        st.Pw[:, 0, 0] = self.cfg.initial_weight_variance()[0]
+
     def set_noise(self, position_noise_m=None, process_noise=None) -> None:
         """Fix the noise per run (the tuned baselines' grid): position-noise std and the physics
         model's q, each a scalar or (N,); with ``adapt_noise = False`` they then stay put."""

@@ -53,6 +53,7 @@ def format_file(r: FileReport) -> str:
                      f"{_f(r.paper_rmse_vs_truth_mps):>12}  (expected to diverge: docs/paper-reproduction.md)")
     lines.append(f"  truth: {r.truth_source or 'none'}; weights converge at "
                  + (f"{r.converge_s:.1f} s" if r.converge_s is not None else "- (not within the log)"))
+    lines += [f"  airframe change at {c}" for c in r.airframe_changes]
     if r.outputs:
         lines.append("  wrote " + ", ".join(r.outputs))
     return "\n".join(lines)

@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import overload
@@ -103,6 +103,7 @@ class FileReport:
     paper_rmse_vs_log_mps: float | None = None  # the paper's literal observer, when it ran
     paper_rmse_vs_truth_mps: float | None = None
     converge_s: float | None = None
+    airframe_changes: list[str] = field(default_factory=list)  # each change the detector decided (its text, with t)
     interrupted: str | None = None  # "SIGINT", "SIGTERM" (or STOPPED / NOT_STARTED): outputs hold what was read
     outputs: list[str] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
@@ -396,6 +397,7 @@ def _fill(rep: FileReport, stats: ReadStats, run: _Run, flight) -> None:
     rep.resets = {k: v for k, v in counts.items() if k.startswith("reset")}
     rep.gaps = int(counts["restart: gap"])
     rep.gated = int(run.est.observer.counters.gated)
+    rep.airframe_changes = [f"t {e.t_s:.1f} s: {e.text()}" for e in run.est.changes]
 
 
 def _truth(path: Path, options: ReplayOptions, run: _Run, extra: dict, stats: ReadStats, rep: FileReport):
@@ -508,7 +510,7 @@ def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: Repla
             opened.append(("--csv", csv_path, CsvSink(csv_path, fsync=False)))
         except OSError as exc:
             failed.append(f"--csv {csv_path}: cannot write ({exc.strerror or exc})")
-    _feed_sinks([s for _, _, s in opened], cols, truth, back_s)
+    _feed_sinks([s for _, _, s in opened], cols, truth, back_s, rep.airframe_changes)
     for flag, path, sink in opened:
         if sink.errors:
             failed.append(f"{flag} {path}: not written ({', '.join(sorted(sink.errors))})")
@@ -518,8 +520,9 @@ def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: Repla
         rep.error = "; ".join(failed + ([rep.error] if rep.error else []))
 
 
-def _feed_sinks(sinks: list, cols: EstimateColumns, truth, back_s: float) -> None:
-    """A whole run through the sink protocol: per clock epoch its truth, then its estimates."""
+def _feed_sinks(sinks: list, cols: EstimateColumns, truth, back_s: float, changes: Sequence[str] = ()) -> None:
+    """A whole run through the sink protocol: per clock epoch its truth, then its estimates; then the
+    airframe changes as events (``t T s: text``, at their time)."""
     from ..sinks.base import SinkSet
 
     out = SinkSet(sinks)
@@ -531,6 +534,9 @@ def _feed_sinks(sinks: list, cols: EstimateColumns, truth, back_s: float) -> Non
                 out.truth(tr.take(sel))
             if (sel := e_est == e).any():
                 out.write(cols.take(sel))
+        for c in changes:
+            t_s, text = c.split(": ", 1)
+            out.event(text, "warning", float(t_s.split()[1]))
     finally:
         out.close()
 

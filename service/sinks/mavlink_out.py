@@ -8,6 +8,8 @@ component 191, MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer), at most ``ra
 - NAMED_VALUE_FLOAT "PIOBS_WN" = ||W|| and "PIOBS_GAIN" = the thrust gain (time_boot_ms = autopilot
   time); with ``weights=True`` also "PIOBS_DN", "PIOBS_DE", "PIOBS_DD" (drag), "PIOBS_BN", "PIOBS_BE";
 - HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID) so the component is listed;
+- STATUSTEXT (severity WARNING) for an airframe change ("pi-observer: airframe changed: ...", in
+  50-character chunks sharing one id), so a ground station shows it;
 - ODOMETRY only with ``odometry=True``: the model position and estimated velocity in LOCAL_NED,
   attitude and covariances unknown (NaN), estimator_type MAV_ESTIMATOR_TYPE_NAIVE ("no real
   covariance feedback"): an external estimate, not a sensor. Do not send it to an autopilot that
@@ -38,6 +40,7 @@ DEFAULT_URL = "udpout:127.0.0.1:14551"
 SOURCE_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 VECT_NAME = b"PIOBS_V"
 WEIGHT_VALUE_NAMES = (b"PIOBS_GAIN", b"PIOBS_DN", b"PIOBS_DE", b"PIOBS_DD", b"PIOBS_BN", b"PIOBS_BE")
+STATUSTEXT_PREFIXES = ("airframe changed",)  # the events a ground station is told of (STATUSTEXT)
 
 
 def parse_udpout(url: str) -> tuple[str, int]:
@@ -75,6 +78,8 @@ class MavlinkOutSink(SinkBase):
         self.weights, self.odometry, self.heartbeat = weights, odometry, heartbeat
         self.published = 0
         self.skipped = 0
+        self.texts_sent = 0  # STATUSTEXT messages (events) sent
+        self._text_id = 0
         self._next = -math.inf  # wall time the next send is due
         self._last_hb = -math.inf
         sock = socket.socket(socket.AF_INET6 if ":" in self.addr[0] else socket.AF_INET, socket.SOCK_DGRAM)
@@ -121,6 +126,19 @@ class MavlinkOutSink(SinkBase):
                 nan, nan, nan, [nan] + [0.0] * 20, [nan] + [0.0] * 20,
                 estimator_type=mavlink2.MAV_ESTIMATOR_TYPE_NAIVE))
         self.published += 1
+
+    def event(self, text: str, level: str = "info", t_s: float | None = None) -> None:
+        """An airframe change goes out as STATUSTEXT (severity WARNING), in chunks of 50 characters
+        sharing one id (MAVLink 2's long-text form), so a ground station shows it."""
+        if self._sock is None or not text.startswith(STATUSTEXT_PREFIXES):
+            return
+        raw = f"pi-observer: {text}".encode("ascii", "replace")
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [raw[i:i + 50] for i in range(0, len(raw), 50)] or [b""]
+        for seq, chunk in enumerate(chunks):
+            self._send(lambda c=chunk, q=seq: self.mav.statustext_send(mavlink2.MAV_SEVERITY_WARNING, c,
+                                                                        id=self._text_id, chunk_seq=q))
+        self.texts_sent += 1
 
     def _send(self, fn) -> None:
         """Pack and send one message; a packing error is counted, never raised."""

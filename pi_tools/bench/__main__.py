@@ -1,4 +1,4 @@
-"""``python -m pi_tools.bench {accuracy,speed,replay,latency,real,firmware}``: print benchmark figures
+"""``python -m pi_tools.bench {accuracy,speed,replay,latency,real,firmware,change}``: print benchmark figures
 (see docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
@@ -110,7 +110,19 @@ def main(argv=None) -> int:
                                                           "estimator), as the last line")
     real.add_argument("--native-only", action="store_true", help="skip the 2 Hz link")
     real.set_defaults(func=cmd_real)
+    from .change import cmd_change
     from .firmware import cmd_firmware
+
+    ch = sub.add_parser("change", help="the airframe-change detector: false alarms on every plant flight, randomized "
+                                       "vehicle and log, and the delay to detect a thrust change in flight")
+    ch.add_argument("logs", nargs="*", metavar="LOG", help="logs, folders or globs to replay for false alarms "
+                                                           "(default: the public logs, ../shared/data/logs)")
+    ch.add_argument("--seeds", type=_count, default=5, help="seeds per plant scenario and case (default 5)")
+    ch.add_argument("--randomized", type=int_in(0, None, "a count"), default=60, metavar="N",
+                    help="randomized vehicles (default 60)")
+    ch.add_argument("--jobs", type=_count, default=2, help="worker processes (default 2)")
+    ch.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    ch.set_defaults(func=cmd_change)
 
     fw = sub.add_parser("firmware", help="real PX4 SIH and ArduCopter SITL flights with the daemon on the companion "
                                          "port: every estimator against the simulator's truth (needs root and "

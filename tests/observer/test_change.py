@@ -99,3 +99,14 @@ def test_live_and_replay_decide_the_same_change_at_the_same_sample():
     assert len(live.changes) == 1 and [e.text() for e in live.changes] == [e.text() for e in rep.changes]
     assert live.counts["airframe change"] == 1
     assert np.array_equal(lv.vel_ned, rv.vel_ned) and np.array_equal(lv.weights, rv.weights)
+
+
+def test_the_change_benchmark_counts_detections_and_false_alarms():
+    from pi_tools.bench.change import _flight, summarize
+
+    plant = [_flight(("plant", "hover_gusts", "noise-0.05", 0, f)) for f in (1.0, 0.85, 1.15)]
+    text, fig = summarize(plant, [{"log": "x.tlog", "ok": True, "error": None, "events": [], "duration_s": 1.0}])
+    assert fig["false_plant"] == {"flights": 1, "with_false_events": 0}
+    assert fig["false_logs"] == {"logs": 1, "with_false_events": 0}
+    assert fig["x0.85_plant"]["detected"] == 1 and 0.0 < fig["x0.85_plant"]["median_delay_s"] < 10.0
+    assert "false alarms" in text and "thrust x0.85" in text

@@ -80,7 +80,8 @@ def test_bench_baselines_run_through_the_gaps_the_observer_restarts_at(ardu):
     cols, _ = _estimates(path)
     dt = np.diff(cols.t_s)
     assert (dt > 1.0).mean() > 0.3 and dt.max() < 10.0  # the link's gaps: over 1 s, under BREAK_GAP_S
-    assert rows["flight"]["restarts"] > 20  # the observer restarted at many of them
+    # (the observer restarted its filter bank at each of them until issue 19: now it keeps it through
+    # a slow link's long intervals, rows["flight"]["restarts"] is 0; the baselines never depended on it)
     # The bench's fd is a plain backward difference over every position the observer used, one run.
     fd = np.vstack([np.zeros((1, 3)), np.diff(cols.meas_pos_ned, axis=0) / dt[:, None]])
     air = real.airborne_mask(cols.t_s, res.windows.flights)
@@ -94,7 +95,7 @@ def test_bench_baselines_run_through_the_gaps_the_observer_restarts_at(ardu):
 def test_replay_constant_velocity_kf_is_restarted_only_where_the_data_breaks(ardu):
     path, _, _ = ardu
     rep = replay_file(path)
-    assert rep.error is None and rep.gaps > 20  # the observer restarted at the gaps over its 1 s
+    assert rep.error is None  # (the observer restarted at the gaps over its 1 s until issue 19)
     cols, _ = _estimates(path)
     kf = cv_kf_velocities(cols.t_s, cols.meas_pos_ned, np.arange(len(cols.t_s)) == 0, KF_CV_Q,
                           load_flight_config(None).position_noise_m)

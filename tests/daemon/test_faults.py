@@ -99,7 +99,10 @@ def test_rerun_viewer_refusing_connections_does_not_stop_estimation():
     p95, span = _recovered_after(collect.estimates, collect.truths, collect.estimates.t_s[0])
     print(f"refused viewer: {summary.estimates} estimates, p95 error after 5 s {p95:.3f} over {span:.1f} s, "
           f"rerun errors {dict(viewer.errors)}")
-    assert summary.estimates > 300 and collect.closed == 1
+    # counted against what arrived (with two CPU hogs beside the suite the plant sent 265 positions, not 400)
+    skipped = sum(v for k, v in summary.estimator.items() if k.startswith("skipped"))
+    delivered = summary.samples["PositionSample"]
+    assert delivered > 100 and summary.estimates + skipped == delivered and collect.closed == 1
     assert sum(viewer.errors.values()) >= 1  # the sink noticed (and logged) the missing viewer
     assert p95 < RECOVERED_MPS
 

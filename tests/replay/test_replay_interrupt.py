@@ -55,7 +55,8 @@ def test_realtime_replay_stopped_by_a_signal_keeps_what_it_read(plant, tmp_path,
     with open(c, newline="") as f:
         rows = list(csv.DictReader(f))
     # a few seconds of a 30 s log at ~30 Hz: the rows so far, no more, no fewer than the report says
-    assert 30 < len(rows) < 30 * 20 and len(rows) == report["samples_used"]
+    # (how many were read in 5 s is the machine's: 4 with two CPU hogs beside the suite, ~140 quiet)
+    assert 0 < len(rows) < 30 * 20 and len(rows) == report["samples_used"]
     assert float(rows[-1]["time_s"]) - float(rows[0]["time_s"]) < 20.0
     assert RERUN, "the rerun command of rerun-sdk"
     v = subprocess.run([RERUN, "rrd", "verify", str(r)], capture_output=True, text=True, timeout=120)

@@ -384,7 +384,8 @@ def _replay(path: Path, options: ReplayOptions, suffix: str | None, rep: FileRep
         error = f"{error}; {src.stats.damage[0]}"
     rep.error = error
     c0 = time.perf_counter()
-    _write_outputs(rep, cols, truth, options, suffix, flight.gravity, run.est.reboot_back_s)
+    _write_outputs(rep, cols, truth, options, suffix, flight.gravity, run.est.reboot_back_s,
+                   [(e.t_s, e.text()) for e in run.est.changes])
     rep.timings_s["outputs"] = time.perf_counter() - c0
 
 
@@ -487,7 +488,7 @@ def _verdict(src, run: _Run, rep: FileReport) -> str | None:
 
 
 def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: ReplayOptions, suffix: str | None,
-                   gravity: float = 9.81, back_s: float = 1.0) -> None:
+                   gravity: float = 9.81, back_s: float = 1.0, events: Sequence[tuple[float, str]] = ()) -> None:
     """The recording and the CSV of what was estimated, written by the live sinks (truth first,
     one clock epoch at a time, as a link delivers it); one that cannot be written is the error,
     naming its flag (never blamed on the input log)."""
@@ -510,7 +511,7 @@ def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: Repla
             opened.append(("--csv", csv_path, CsvSink(csv_path, fsync=False)))
         except OSError as exc:
             failed.append(f"--csv {csv_path}: cannot write ({exc.strerror or exc})")
-    _feed_sinks([s for _, _, s in opened], cols, truth, back_s, rep.airframe_changes)
+    _feed_sinks([s for _, _, s in opened], cols, truth, back_s, events)
     for flag, path, sink in opened:
         if sink.errors:
             failed.append(f"{flag} {path}: not written ({', '.join(sorted(sink.errors))})")
@@ -520,9 +521,10 @@ def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: Repla
         rep.error = "; ".join(failed + ([rep.error] if rep.error else []))
 
 
-def _feed_sinks(sinks: list, cols: EstimateColumns, truth, back_s: float, changes: Sequence[str] = ()) -> None:
+def _feed_sinks(sinks: list, cols: EstimateColumns, truth, back_s: float,
+                events: Sequence[tuple[float, str]] = ()) -> None:
     """A whole run through the sink protocol: per clock epoch its truth, then its estimates; then the
-    airframe changes as events (``t T s: text``, at their time)."""
+    warnings of the run (the airframe changes: (t, text)) as events at their time."""
     from ..sinks.base import SinkSet
 
     out = SinkSet(sinks)
@@ -534,9 +536,8 @@ def _feed_sinks(sinks: list, cols: EstimateColumns, truth, back_s: float, change
                 out.truth(tr.take(sel))
             if (sel := e_est == e).any():
                 out.write(cols.take(sel))
-        for c in changes:
-            t_s, text = c.split(": ", 1)
-            out.event(text, "warning", float(t_s.split()[1]))
+        for t_s, text in events:
+            out.event(text, "warning", t_s)
     finally:
         out.close()
 

@@ -98,10 +98,11 @@ def rmse_after_ref(collect) -> float:
 def test_mavsdk_source_end_to_end(position_time, tmp_path):
     from service.sinks.rerun_sink import RerunSink
 
-    # at half the pymavlink test's pace: MAVSDK's core drops callbacks a starved Python side does not
-    # take in time ("a subscriber is not keeping up"), and at 4x one such stall on a loaded CI
-    # machine cost 2 s of simulated attitude inside the 10 s scored (RMSE 0.31 once)
-    speed = SPEED / 2
+    # in real time, a quarter of the pymavlink test's pace: MAVSDK's core drops callbacks a starved
+    # Python side does not take in time ("a subscriber is not keeping up"); at 4x one such stall on a
+    # loaded CI machine cost 2 s of simulated attitude inside the 10 s scored (RMSE 0.31 once), and at
+    # 2x it did again beside the install tests on the other worker (0.311)
+    speed = SPEED / 4
     plant = Plant("udpin:127.0.0.1:0", speed=speed, duration_s=FLIGHT_S + 8)
     collect = Collect()
     rrd = tmp_path / "run.rrd"

@@ -45,7 +45,7 @@ class ChangeConfig:
     max_climb_mps: float = 0.3  # ... and those climbing or sinking faster (vertical drag; a climbing rotor
     # makes less thrust: a real PX4 climbing at 0.3-0.8 m/s read 12 % weaker for seconds)
     hover_band: float = 0.4  # ... and those this far from the hover thrust (motors near their limit are
-    # not linear: ArduCopter at 0.82 on a 12 m/s dash read 15 % weaker), so changes up to 40 % are seen
+    # not linear: ArduCopter at 0.82 on a 12 m/s dash read 16 % weaker), so changes up to 40 % are seen
     gravity: float = 9.81
 
 

@@ -183,7 +183,7 @@ class PlantRunner:
                 tick = sim.step()
                 if speed > 0:
                     target = wall0 + (tick.truth.t_s - t0) / speed
-                    self._serve_until(target, wall0, t0)
+                    self._serve_until(target, wall0, t0, sim_us(tick.truth.t_s))
                     lag = time.monotonic() - target
                     if lag > _MAX_LAG_S:
                         log.warning("%.2f s behind real time: rebasing the clock", lag)
@@ -203,15 +203,17 @@ class PlantRunner:
         return self.stats
 
     # -- internals ------------------------------------------------------------------------
-    def _serve_until(self, target: float, wall0: float, t0: float) -> None:
-        """Real time: answer clients until the wall clock reaches ``target``."""
+    def _serve_until(self, target: float, wall0: float, t0: float, tick_us: int) -> None:
+        """Real time: answer clients until the wall clock reaches ``target`` (the tick at ``tick_us``).
+        Answers carry the wall clock's sim time, never past the tick not yet sent: a plant that fell
+        behind (a loaded machine) must not stamp a reply, or restart a stream, in its own future."""
         link = self.link
         assert link is not None
         while True:
             remaining = target - time.monotonic()
             chunks = link.poll(max(0.0, remaining) if not self._stop.is_set() else 0.0)
             if chunks:
-                now = sim_us(t0 + (time.monotonic() - wall0) * self.options.speed)
+                now = min(sim_us(t0 + (time.monotonic() - wall0) * self.options.speed), tick_us)
                 self._serve(chunks, max(self._last_sent_us, now))
             if remaining <= 0 or self._stop.is_set():
                 return

@@ -15,7 +15,8 @@ from service.sources.pymavlink_source import PymavlinkSource
 pytestmark = pytest.mark.network
 
 RATES = {"LOCAL_POSITION_NED": 30.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 10.0}
-SPEED = 4.0
+SPEED = 2.0  # sim seconds per wall second: at 4x a loaded CI machine starved the in-process plant and
+# daemon (the plant 0.55 s behind real time) and the RMSE after 20 s read 0.32 once (0.06 here)
 FLIGHT_S = 30.0  # sim seconds: 20 s to converge, then 10 s scored
 
 
@@ -36,6 +37,7 @@ def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
     err = rmse_after(collect.estimates, collect.truths, 20.0)
     ref = rmse_after_ref(collect)
     print(f"pymavlink e2e: {summary.estimates} estimates, RMSE after 20 s {err:.4f} m/s (EKF reference {ref:.4f})")
+    explain(summary, collect)
     assert err is not None and math.isfinite(err)
     assert 0.01 < err < 0.25, err
     # ... and matches the accuracy benchmark for that scenario at the daemon's rate (within 20 %)
@@ -48,6 +50,22 @@ def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
     assert "rates requested" in texts and "accepted" in texts and "rates measured" in texts
     assert collect.closed == 1
     check_rrd(rrd, collect)
+
+
+def explain(summary, collect) -> None:
+    """What the run saw (printed: pytest shows it when an assertion fails): the summary, the
+    warnings, and the error per 2 s of autopilot time."""
+    import numpy as np
+
+    from daemon_helpers import velocity_errors
+
+    print("\n".join(summary.lines()))
+    print("\n".join(f"{lvl}: {text}" for lvl, text in collect.events if lvl != "info"))
+    t, e = velocity_errors(collect.estimates, collect.truths)
+    if len(t):
+        bins = np.arange(np.floor(t[0]), t[-1] + 2.0, 2.0)
+        print("error per 2 s:", " ".join(f"{b:.0f}:{np.sqrt(np.nanmean(e[(t >= b) & (t < b + 2)] ** 2)):.2f}"
+                                        for b in bins if ((t >= b) & (t < b + 2) & np.isfinite(e)).any()))
 
 
 def check_rrd(rrd: Path, collect) -> None:
@@ -102,7 +120,7 @@ def test_mavsdk_source_end_to_end(position_time, tmp_path):
     # Python side does not take in time ("a subscriber is not keeping up"); at 4x one such stall on a
     # loaded CI machine cost 2 s of simulated attitude inside the 10 s scored (RMSE 0.31 once), and at
     # 2x it did again beside the install tests on the other worker (0.311)
-    speed = SPEED / 4
+    speed = SPEED / 2
     plant = Plant("udpin:127.0.0.1:0", speed=speed, duration_s=FLIGHT_S + 8)
     collect = Collect()
     rrd = tmp_path / "run.rrd"

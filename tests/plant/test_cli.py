@@ -128,3 +128,48 @@ def test_signal_stops_cleanly_and_flushes_tlog(tmp_path, sig):
     assert {m.get_type() for _, m in records} >= {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED"}
     stamps = [s for s, _ in records]  # real time: stamped with the wall clock (UNIX µs)
     assert wall_start_us <= stamps[0] <= stamps[-1] <= time.time_ns() // 1000
+
+
+def test_a_plant_behind_real_time_answers_on_its_own_clock_not_ahead_of_it():
+    """A plant that fell behind (a loaded machine) stamps its answers, and restarts the streams a
+    client asks for, at the tick it has not sent yet, never at the later time its wall clock says:
+    else the stream stops until the sim catches up, and the reply's time runs ahead of the telemetry."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from sitl_plant.cli import PlantOptions, PlantRunner
+
+    runner = PlantRunner(PlantOptions(scenario="figure8", out="udpin:127.0.0.1:0", speed=1.0, duration_s=1.0))
+    runner.open()
+    try:
+        client = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        sent: list[bytes] = []
+
+        class Behind:  # the link: one request waiting, the answers kept
+            chunks = [client.timesync_encode(0, 42).pack(client)
+                      + client.command_long_encode(1, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                   mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / 30,
+                                                   0, 0, 0, 0, 0).pack(client)]
+
+            def poll(self, timeout_s):
+                out, self.chunks = self.chunks, []
+                return out
+
+            def send(self, data):
+                sent.append(data)
+
+            def close(self):
+                pass
+
+        real_link, runner.link = runner.link, Behind()
+        tick_us = 5_000_000
+        now = time.monotonic()
+        # the wall clock says the sim should be at 100 s; the next tick to send is at 5 s
+        runner._serve_until(now - 1.0, now - 100.0, 0.0, tick_us)
+        runner.link = real_link
+        parser = mavlink2.MAVLink(None)
+        msgs = [m for d in sent for m in parser.parse_buffer(d) or []]
+        sync = [m for m in msgs if m.get_type() == "TIMESYNC"]
+        assert len(sync) == 1 and sync[0].ts1 == 42 and sync[0].tc1 == tick_us * 1000, sync
+        assert "LOCAL_POSITION_NED" in runner.emitter.scheduler.due(tick_us)  # restarted now, not at 100 s
+    finally:
+        runner._close()

@@ -4,9 +4,19 @@
 the systemd unit into ``service/_defaults/`` and every ``config/scenarios/*.toml`` into
 ``sitl_plant/_scenarios/`` (globs: a new file there ships without being listed anywhere). An
 installed package reads those copies; a checkout or an editable install reads ``config/``.
+
+The build also compiles the observer's kernels into the build folder (``service.runtime.
+build_kernels``: numba's cache, keyed by source content and CPU), so that the wheel ships them and
+an install on this machine serves at once instead of compiling for a minute. Best effort: when it
+cannot (no numba in the build environment, PI_OBSERVER_BUILD_KERNELS=0) the wheel ships without
+them and the first run compiles, as before.
 """
 
+import os
 import shutil
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 from setuptools import setup
@@ -32,9 +42,40 @@ class BuildPyWithDefaults(build_py):
             out = Path(self.build_lib) / rel
             out.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, out)
+        self.kernels = build_kernels(Path(self.build_lib).resolve())
 
     def get_outputs(self, include_bytecode: bool = True) -> list[str]:
-        return super().get_outputs(include_bytecode) + [str(Path(self.build_lib) / rel) for _, rel in bundled_files()]
+        return (super().get_outputs(include_bytecode) + [str(Path(self.build_lib) / rel) for _, rel in bundled_files()]
+                + [str(p) for p in getattr(self, "kernels", [])])
+
+
+def build_kernels(lib: Path) -> list[Path]:
+    """Compile the kernels in ``lib`` (the build folder) with this interpreter; the cache files
+    written there (empty when it could not: said on stderr, the build goes on)."""
+    if os.environ.get("PI_OBSERVER_BUILD_KERNELS", "1") == "0":
+        print("pi-observer build: PI_OBSERVER_BUILD_KERNELS=0: kernels not compiled", file=sys.stderr)
+        return []
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")}
+    env.update(PYTHONPATH=str(lib), PYTHONDONTWRITEBYTECODE="1")
+    with tempfile.TemporaryDirectory() as work:
+        # the build folder's packages, not an editable install's (its finder comes first in meta_path)
+        code = ("import pathlib, sys; lib = pathlib.Path(sys.argv[2]).resolve(); sys.path.insert(0, str(lib)); "
+                "sys.meta_path[:] = [f for f in sys.meta_path if '__editable__' not in getattr(f, '__module__', '')]; "
+                "import service; assert lib in pathlib.Path(service.__file__).resolve().parents, service.__file__; "
+                "from service.runtime import build_kernels; print(round(build_kernels(pathlib.Path(sys.argv[1]))))")
+        try:
+            r = subprocess.run([sys.executable, "-c", code, work, str(lib)], cwd=work, env=env, capture_output=True,
+                               text=True, timeout=1800)
+        except (OSError, subprocess.TimeoutExpired) as e:
+            print(f"pi-observer build: kernels not compiled ({e}); the first run compiles them", file=sys.stderr)
+            return []
+    if r.returncode != 0:
+        tail = (r.stderr.strip().splitlines() or ["?"])[-1]
+        print(f"pi-observer build: kernels not compiled ({tail}); the first run compiles them", file=sys.stderr)
+        return []
+    files = sorted(p for ext in ("nbi", "nbc") for p in lib.rglob(f"__pycache__/*.{ext}"))
+    print(f"pi-observer build: {len(files)} kernel cache files compiled in {r.stdout.strip()} s", file=sys.stderr)
+    return files
 
 
 setup(cmdclass={"build_py": BuildPyWithDefaults})

@@ -27,6 +27,8 @@ from service.scoring import rmse, truth_at
 from service.service_config import SourceConfig
 from service.sinks.base import SinkBase
 
+log = logging.getLogger("pi_observer.demo")
+
 KEEP_S = 600.0  # the RMSE table covers at most the last 10 minutes (bounded memory with --forever)
 PROGRESS_S = 10.0
 PAPER_NOTE = ("the paper observer is the paper's observer exactly as written (eqs. 14-20, printed parameters): "
@@ -41,8 +43,12 @@ async def fly(cfg, sinks: list, scenario: str = "figure8", duration_s: float = 6
     from ``cfg`` (its [source] pointed at the plant), writing to ``sinks``; returns (Summary, Daemon).
     ``built(daemon)`` is called before it runs; ``then(daemon)`` is awaited once the plant has
     finished, while the daemon still serves. The run ends there, or on SIGINT/SIGTERM."""
+    from service.runtime import warm_kernels
     from sitl_plant.cli import PlantOptions, PlantRunner
 
+    took = warm_kernels()  # before the plant takes off: on a fresh checkout numba compiles for a minute
+    if took > 2.0:
+        log.info("observer kernels compiled before take-off", extra={"fields": {"seconds": round(took, 1)}})
     plant = PlantRunner(PlantOptions(scenario=scenario, out="udpin:127.0.0.1:0", speed=speed, duration_s=duration_s,
                                      seed=seed))
     plant.open()

@@ -113,9 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point."""
-    from .runtime import ensure_numba_cache
+    from .runtime import ensure_numba_cache, seed_numba_cache
 
     ensure_numba_cache()  # before numba is imported: a sandboxed service has no writable __pycache__ or home
+    seed_numba_cache()  # and before any kernel is loaded: the ones the wheel shipped, where numba will look
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -173,11 +173,13 @@ class Daemon:
                     signals.append(sig)
                 except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
                     pass
-        from .runtime import warm_kernels
+        from .runtime import compiled_counts, warm_kernels
 
         took = warm_kernels()  # before serving: the first sample must not wait for a compiler
-        if took > 1.0:
-            log.info("compiled kernels loaded", extra={"fields": {"seconds": round(took, 1)}})
+        loaded, compiled = compiled_counts()
+        if took > 1.0 or compiled:
+            log.info("compiled kernels ready", extra={"fields": {"seconds": round(took, 1), "from_cache": loaded,
+                                                                 "compiled_now": compiled}})
         self._t0 = time.monotonic()
         self._rate_mark = (self._t0, Counter(self.samples))
         try:

@@ -8,6 +8,7 @@ directory, READY sent, the daemon serving (systemd itself does not run here)."""
 from __future__ import annotations
 
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -115,6 +116,17 @@ def test_the_wheel_ships_every_package_typed(wheel):
         assert (ROOT / pkg / "py.typed").is_file(), pkg
         sources = {str(p.relative_to(ROOT)) for p in (ROOT / pkg).rglob("*.py") if "_defaults" not in p.parts}
         assert sources <= names, sorted(sources - names)[:5]
+
+
+def test_the_wheel_ships_the_kernels_compiled_in_its_build(wheel):
+    """setup.py compiles every kernel module's functions in the build (numba's cache files), for
+    the live path and a replay: an install on this machine loads them instead of compiling."""
+    names = [n for n in zipfile.ZipFile(wheel).namelist() if n.endswith((".nbi", ".nbc"))]
+    for prefix in ("service/observer/__pycache__/_flight_kernel.run_kernel-", "service/observer/__pycache__/"
+                   "_flight_kernel.step_kernel-", "service/__pycache__/decode._decode-",
+                   "service/__pycache__/reset_policy.admit-", "service/__pycache__/scoring._match-"):
+        got = [n for n in names if n.startswith(prefix)]
+        assert any(n.endswith(".nbi") for n in got) and any(n.endswith(".nbc") for n in got), prefix
 
 
 def test_installed_package_replays_and_runs_from_outside_the_checkout(venv, tmp_path):
@@ -232,6 +244,8 @@ def test_unit_starts_in_its_own_sandbox_and_serves(venv, tmp_path):
     cfg.parent.mkdir()
     cfg.write_text(f'[source]\nconnect = "udpin://127.0.0.1:{port}"\n[sinks]\ncsv = "estimates.csv"\n')
     argv[argv.index("--config") + 1] = str(cfg)
+    shipped = {p: p.stat().st_mtime_ns for p in site.rglob("*.nb[ic]")}  # the kernels the wheel ships
+    assert shipped, "the installed wheel ships no compiled kernels"
     read_only = [site, home, ROOT]
     if os.geteuid() != 0:
         for p in (site, home):
@@ -253,7 +267,7 @@ def test_unit_starts_in_its_own_sandbox_and_serves(venv, tmp_path):
     plant = None
     try:
         t0 = time.monotonic()
-        while not any("READY=1" in m for m in messages):  # a cold compile first: ~40 s here
+        while not any("READY=1" in m for m in messages):  # the shipped kernels: seconds (a compile: ~40 s)
             assert proc.poll() is None, proc.communicate()[1][-3000:]
             assert time.monotonic() - t0 < 280, "no READY within the unit's TimeoutStartSec"
             time.sleep(0.2)
@@ -279,10 +293,13 @@ def test_unit_starts_in_its_own_sandbox_and_serves(venv, tmp_path):
         notify.close()
         if os.geteuid() != 0:
             subprocess.run(["chmod", "-R", "u+w", str(site), str(home)], check=False)
-    print(f"READY after {ready_s:.1f} s (cold numba compile in the sandbox)")
+    print(f"READY after {ready_s:.1f} s (cold start in the sandbox, the shipped kernels)")
     assert proc.returncode == 0, err[-3000:]
     assert any("STOPPING=1" in m for m in messages)
     assert "velocity RMSE (m/s)" in out
     cache = list((state / "numba-cache").rglob("*.nbi"))
     assert cache, "numba's index files are not in the state directory"
-    assert not list(site.rglob("*.nbi")) and not (home / ".cache").exists()  # nothing written in the tree or home
+    # nothing written in the tree or home; the kernels came from the wheel (seeded), none compiled
+    assert {p: p.stat().st_mtime_ns for p in site.rglob("*.nb[ic]")} == shipped and not (home / ".cache").exists()
+    compiled = [int(n) for n in re.findall(r"compiled_now=(\d+)", err)]
+    assert compiled in ([], [0]), (compiled, [x for x in err.splitlines() if "kernels" in x])

@@ -28,3 +28,40 @@ def test_unwritable_state_directory_falls_back_to_a_private_temporary_folder(tmp
     env = {"STATE_DIRECTORY": "/proc/pi-observer-no-such-dir"}
     chosen = runtime.ensure_numba_cache(env)
     assert chosen is not None and chosen.startswith(str(tmp_path / "pi-observer-numba-"))
+
+
+def _index(path, stamp: bytes, version: str | None = None) -> None:
+    """A numba cache index as numba 0.68 writes one: its version, then (source stamp, overloads)."""
+    import pickle
+
+    import numba
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        pickle.dump(version or numba.__version__, f, protocol=-1)
+        f.write(pickle.dumps((stamp, {("sig",): path.name[:-4] + ".1.nbc"})))
+
+
+def test_shipped_kernels_seed_numbas_cache_dir_once_and_replace_stale_ones(tmp_path):
+    """The kernels a wheel ships (the packages' __pycache__) are copied where numba looks when
+    NUMBA_CACHE_DIR is set (its own path rule), index last; not again when there; a stale index
+    (another source) is replaced; one from another numba is not copied."""
+    from numba.core.caching import _CacheLocator
+
+    root = tmp_path / "site"
+    pyc = root / "service" / "observer" / "__pycache__"
+    _index(pyc / "k.f-10.py311.nbi", b"new source")
+    (pyc / "k.f-10.py311.1.nbc").write_bytes(b"code")
+    _index(pyc / "k.g-20.py311.nbi", b"new source", version="0.1.0")
+    (pyc / "k.g-20.py311.1.nbc").write_bytes(b"old numba's code")
+    cache = tmp_path / "numba-cache"
+    dest = cache / _CacheLocator.get_suitable_cache_subpath(str(pyc.parent / "k.py"))
+    assert runtime.seed_numba_cache(str(cache), root=root) == 1
+    assert (dest / "k.f-10.py311.1.nbc").read_bytes() == b"code"
+    assert (dest / "k.f-10.py311.nbi").read_bytes() == (pyc / "k.f-10.py311.nbi").read_bytes()
+    assert not (dest / "k.g-20.py311.nbi").exists()
+    assert runtime.seed_numba_cache(str(cache), root=root) == 0  # already there
+    _index(dest / "k.f-10.py311.nbi", b"old source")
+    assert runtime.seed_numba_cache(str(cache), root=root) == 1  # stale: replaced
+    assert (dest / "k.f-10.py311.nbi").read_bytes() == (pyc / "k.f-10.py311.nbi").read_bytes()
+    assert runtime.seed_numba_cache("", root=root) == 0  # no cache dir: nothing to seed

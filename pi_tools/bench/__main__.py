@@ -1,4 +1,4 @@
-"""``python -m pi_tools.bench {accuracy,speed,replay,latency,real,firmware,change}``: print benchmark figures
+"""``python -m pi_tools.bench {accuracy,speed,replay,latency,real,firmware,change,start}``: print benchmark figures
 (see docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
@@ -123,6 +123,16 @@ def main(argv=None) -> int:
     ch.add_argument("--jobs", type=_count, default=2, help="worker processes (default 2)")
     ch.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ch.set_defaults(func=cmd_change)
+
+    from .start import cmd_start
+
+    st = sub.add_parser("start", help="seconds from `pi-observer run` to its first estimate on a fresh "
+                                      "non-editable install: the kernels shipped in the wheel, the sandboxed unit, "
+                                      "compiled at start")
+    st.add_argument("--runs", type=_count, default=1, help="warm starts after the cold one, per case (default 1)")
+    st.add_argument("--keep", metavar="DIR", help="build and install there, and keep it (default: a temporary folder)")
+    st.add_argument("--json", action="store_true", help="print a JSON array as the last line")
+    st.set_defaults(func=cmd_start)
 
     fw = sub.add_parser("firmware", help="real PX4 SIH and ArduCopter SITL flights with the daemon on the companion "
                                          "port: every estimator against the simulator's truth (needs root and "

@@ -56,7 +56,6 @@ def explain(summary, collect) -> None:
     """What the run saw (printed: pytest shows it when an assertion fails): the summary, the
     warnings, and the error per 2 s of autopilot time."""
     import numpy as np
-
     from daemon_helpers import velocity_errors
 
     print("\n".join(summary.lines()))

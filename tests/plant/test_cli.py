@@ -8,6 +8,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 
@@ -145,7 +146,7 @@ def test_a_plant_behind_real_time_answers_on_its_own_clock_not_ahead_of_it():
         sent: list[bytes] = []
 
         class Behind:  # the link: one request waiting, the answers kept
-            chunks = [client.timesync_encode(0, 42).pack(client)
+            chunks: ClassVar[list[bytes]] = [client.timesync_encode(0, 42).pack(client)
                       + client.command_long_encode(1, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / 30,
                                                    0, 0, 0, 0, 0).pack(client)]

@@ -143,6 +143,7 @@ class Daemon:
         self.notify = notify or SdNotify({})
         self.connect = connect or source.describe()
         self.samples: Counter[str] = Counter()
+        self.handled = 0  # items taken from the source's queue (LinkEvents included)
         self.latency, self.latency_estimate, self.sink_ticks = Latency(), Latency(), Latency()
         self._written = False  # the sinks were given something since their last tick
         self.estimates = 0
@@ -249,6 +250,7 @@ class Daemon:
     def handle(self, rx: Received) -> None:
         """One item: events to logs and sinks, samples through the estimator, estimates to sinks."""
         item = rx.item
+        self.handled += 1
         if isinstance(item, LinkEvent):
             self._link_event(item)
             return

@@ -57,6 +57,16 @@ def cmd_speed(args) -> int:
 def cmd_latency(args) -> int:
     from .latency import run_latency
 
+    if args.firmware:
+        from .latency_firmware import run_latency_firmware
+
+        try:
+            rows = run_latency_firmware(args.firmware, out=args.out)
+        except RuntimeError as exc:
+            return usage_error("scripts/bench latency", f"--firmware {args.firmware}: {exc}")
+        if args.json:
+            print(json.dumps(rows))
+        return 0 if all(r["sinks_done"] for r in rows) else 1
     run_latency(duration_s=args.duration, rate_hz=args.rate, rerun=args.rerun, paper=args.paper)
     return 0
 
@@ -98,6 +108,11 @@ def main(argv=None) -> int:
                      help="no Rerun recording sink (default: record to a temporary .rrd)")
     lat.add_argument("--no-rerun", dest="rerun", action="store_false", help=argparse.SUPPRESS)  # the old name
     add_paper(lat, False, " (default off)")
+    lat.add_argument("--firmware", choices=("px4", "ardupilot"),
+                     help="instead: real firmware SITL at real time (needs root and ../shared/firmware), one "
+                          "flight at the daemon's default rates and one with attitude asked at 250 Hz")
+    lat.add_argument("--out", metavar="DIR", help="with --firmware: keep the flights there")
+    lat.add_argument("--json", action="store_true", help="with --firmware: a JSON array as the last line")
     lat.set_defaults(func=cmd_latency)
     from .real import cmd_real
 

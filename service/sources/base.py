@@ -80,6 +80,7 @@ class Source(ABC):
         self.counts: Counter[str] = Counter()  # what the source saw and did, by name
         self.queue_drops = 0
         self.queue_max = 0
+        self.offered = 0  # items put in the queue (each is handled or dropped: offered = handled + queue_drops)
         self.rates = RateMeter()
         self._last_position: float | None = None  # when the last position sample was emitted (monotonic)
 
@@ -109,6 +110,7 @@ class Source(ABC):
         if type(item) is PositionSample:
             self._last_position = time.monotonic()
         q = self.queue
+        self.offered += 1
         if q.full():
             try:
                 q.get_nowait()

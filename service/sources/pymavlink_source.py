@@ -45,6 +45,9 @@ MAV_COMP_ID_ONBOARD_COMPUTER = 191
 LANDED_STATE_HZ = 2.0  # EXTENDED_SYS_STATE, requested beside the configured rates (landed state)
 MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4 = 3, 12
 TRUTH_MESSAGE = {MAV_AUTOPILOT_ARDUPILOTMEGA: "SIM_STATE", MAV_AUTOPILOT_PX4: "HIL_STATE_QUATERNION"}
+RECEIVE_BUFFER_BYTES = 4 << 20  # a UDP socket's kernel buffer: telemetry that comes while the loop is busy
+# (a loaded companion computer, a stall of the process) waits there; the default (208 KiB, about 200
+# datagrams) overflows within a second at 250 Hz streams. The kernel caps it at net.core.rmem_max.
 AUTOPILOT_WAIT_S = 3.0  # how long the truth request waits for the vehicle's heartbeat (its autopilot)
 SILENCE_REREQUEST_S = 3.0  # after this long without telemetry from the vehicle, ask for the rates again
 ACK_TIMEOUT_S = 1.0
@@ -99,6 +102,11 @@ class _Tcp(asyncio.Protocol):
             self._parse_slice()
 
     def _parse_slice(self) -> None:
+        if self.src._closed:  # closed with bytes pending: nothing is emitted after close (it was drained)
+            self.pending.clear()
+            self.parsing = False
+            self._set_lost()
+            return
         chunk = bytes(self.pending[:STREAM_SLICE])
         del self.pending[:STREAM_SLICE]
         # every slice keeps the arrival of the oldest pending byte: the wait here counts as latency
@@ -147,6 +155,7 @@ class PymavlinkSource(Source):
                 raise ValueError(f"rates: unknown MAVLink message {name!r}")
         self.landed_state_hz = landed_state_hz
         self.truth_hz = truth_hz
+        self.receive_buffer: int | None = None  # the UDP socket's kernel buffer, bytes (as granted)
         self.capture = capture  # a TlogCapture, or None
         self._wall_offset_ns = time.time_ns() - time.perf_counter_ns()  # arrival (perf) -> wall clock
         self.local_port, self.bind_host = local_port, bind_host
@@ -223,8 +232,11 @@ class PymavlinkSource(Source):
             self._open_serial()
         else:  # pragma: no cover - parse_connect rejects other kinds
             raise EndpointError(f"{ep}: unsupported kind {ep.kind}")
+        if self._transport is not None:
+            self.receive_buffer = _grow_receive_buffer(self._transport.get_extra_info("socket"))
         self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name="pymavlink-heartbeat"))
-        log.info("listening on %s", self.describe())
+        log.info("listening on %s", self.describe(),
+                 extra={"fields": {"receive_buffer_bytes": self.receive_buffer}})
 
     async def close(self) -> None:
         self._closed = True
@@ -537,6 +549,18 @@ class PymavlinkSource(Source):
 
 
 _TIMED = (PositionSample, AttitudeSample, ThrustSample)  # telemetry: what carries the autopilot's own time
+
+
+def _grow_receive_buffer(sock) -> int | None:
+    """Ask for RECEIVE_BUFFER_BYTES of kernel buffer on a UDP socket; what it granted (None: unknown)."""
+    if sock is None:
+        return None
+    try:
+        if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < RECEIVE_BUFFER_BYTES:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError:
+        return None
 
 
 def _is_loopback(host: str) -> bool:

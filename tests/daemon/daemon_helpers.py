@@ -92,10 +92,66 @@ class Plant:
             assert not self.thread.is_alive(), "plant thread did not stop"
 
 
+class ProcessPlant:
+    """The plant as its own process (``sitl-plant``): no GIL shared with the daemon under test, as on a
+    real companion computer; ``stop()`` ends it by its pid. ``out`` as the CLI's, ``udpin`` with a port."""
+
+    def __init__(self, out: str, speed: float = 4.0, duration_s: float = 60.0, seed: int = 1,
+                 scenario: str = "figure8"):
+        import subprocess
+        import sys
+
+        self.port = int(out.rsplit(":", 1)[1])
+        self.argv = [sys.executable, "-m", "sitl_plant.cli", "--scenario", scenario, "--out", out, "--speed",
+                     f"{speed:g}", "--duration", f"{duration_s:g}", "--seed", str(seed), "-q"]
+        self.proc: subprocess.Popen | None = None
+        self._subprocess = subprocess
+
+    def start(self) -> ProcessPlant:
+        self.proc = self._subprocess.Popen(self.argv, stdout=self._subprocess.DEVNULL,
+                                           stderr=self._subprocess.PIPE, text=True)
+        return self
+
+    def stop(self) -> str:
+        """End it (SIGTERM, then SIGKILL); its stderr."""
+        if self.proc is None:
+            return ""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            err = self.proc.communicate(timeout=10.0)[1]
+        except self._subprocess.TimeoutExpired:
+            self.proc.kill()
+            err = self.proc.communicate()[1]
+        return err or ""
+
+
 def run_daemon(source, sinks, duration_s: float, paper: bool = False, **kw):
     """Run a Daemon for duration_s (no signal handlers) and return (daemon, summary)."""
     daemon = Daemon(source, Estimator(paper=paper), sinks, **kw)
     summary = asyncio.run(asyncio.wait_for(daemon.run(duration_s, install_signals=False), duration_s + 30.0))
+    return daemon, summary
+
+
+def run_daemon_while(plant: ProcessPlant, source, sinks, limit_s: float, after_s: float = 1.0, **kw):
+    """Run a Daemon until ``after_s`` past the plant process's end (at most ``limit_s``): the whole
+    flight whatever the plant's start-up took on a loaded machine. Returns (daemon, summary)."""
+    daemon = Daemon(source, Estimator(), sinks, **kw)
+
+    async def go():
+        async def watch():
+            while plant.proc is not None and plant.proc.poll() is None:
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(after_s)
+            daemon.stop()
+
+        w = asyncio.create_task(watch())
+        try:
+            return await daemon.run(limit_s, install_signals=False)
+        finally:
+            w.cancel()
+
+    summary = asyncio.run(asyncio.wait_for(go(), limit_s + 30.0))
     return daemon, summary
 
 

@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 
 import pytest
-from daemon_helpers import Collect, Plant, free_udp_port, rmse_after, run_daemon
+from daemon_helpers import Collect, ProcessPlant, free_udp_port, rmse_after, run_daemon_while
 
 from service.sources.base import parse_connect
 from service.sources.mavsdk_source import MavsdkSource
@@ -25,13 +25,13 @@ def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
     from service.sinks.rerun_sink import RerunSink
 
     port = free_udp_port()
-    plant = Plant(f"udpout:127.0.0.1:{port}", speed=SPEED, duration_s=FLIGHT_S + 4)
+    plant = ProcessPlant(f"udpout:127.0.0.1:{port}", speed=SPEED, duration_s=FLIGHT_S + 4)
     collect = Collect()
     rrd = tmp_path / "run.rrd"
     source = PymavlinkSource(parse_connect(f"udpin://127.0.0.1:{port}"), rates_hz=RATES, rate_report_s=2.0)
     plant.start()
     try:
-        _daemon, summary = run_daemon(source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / SPEED + 1.0)
+        _daemon, summary = run_daemon_while(plant, source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / SPEED + 30)
     finally:
         plant.stop()
     err = rmse_after(collect.estimates, collect.truths, 20.0)
@@ -115,19 +115,20 @@ def rmse_after_ref(collect) -> float:
 def test_mavsdk_source_end_to_end(position_time, tmp_path):
     from service.sinks.rerun_sink import RerunSink
 
-    # in real time, a quarter of the pymavlink test's pace: MAVSDK's core drops callbacks a starved
-    # Python side does not take in time ("a subscriber is not keeping up"); at 4x one such stall on a
-    # loaded CI machine cost 2 s of simulated attitude inside the 10 s scored (RMSE 0.31 once), and at
-    # 2x it did again beside the install tests on the other worker (0.311)
+    # in real time, the plant in its own process: MAVSDK's core drops callbacks a starved Python side
+    # does not take in time ("a subscriber is not keeping up"); at 4x one such stall on a loaded CI
+    # machine cost 2 s of simulated attitude inside the 10 s scored (RMSE 0.31 once), at 2x it did again
+    # beside the install tests on the other worker (0.311), and at 1x with the plant a thread of this
+    # process (its GIL shared with the daemon) beside a wheel's kernel compile (0.309)
     speed = SPEED / 2
-    plant = Plant("udpin:127.0.0.1:0", speed=speed, duration_s=FLIGHT_S + 8)
+    plant = ProcessPlant(f"udpin:127.0.0.1:{free_udp_port()}", speed=speed, duration_s=FLIGHT_S + 8)
     collect = Collect()
     rrd = tmp_path / "run.rrd"
     source = MavsdkSource(parse_connect(f"udpout://127.0.0.1:{plant.port}"), rates_hz=RATES,
                           position_time=position_time, rate_report_s=2.0)
     plant.start()
     try:
-        _daemon, summary = run_daemon(source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / speed + 2.0)
+        _daemon, summary = run_daemon_while(plant, source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / speed + 30)
     finally:
         plant.stop()
     check_rrd(rrd, collect)

@@ -31,8 +31,11 @@ def test_full_queue_drops_the_oldest_and_counts():
     assert kept == [6.0, 7.0, 8.0, 9.0] and src.queue_drops == 6 and src.queue_max == 4
 
 
+SINK_S = 0.05  # per estimate: at most 20 estimates/s, far below what the plant offers even when starved
+
+
 class SlowSink(Collect):
-    """A sink that takes 20 ms per estimate (a blocking disk or a viewer that stalls)."""
+    """A sink that takes SINK_S per estimate (a blocking disk or a viewer that stalls)."""
 
     def __init__(self):
         super().__init__()
@@ -40,7 +43,7 @@ class SlowSink(Collect):
 
     def write(self, cols, wall_s: float | None = None) -> None:
         self.called_at.append(time.monotonic())
-        time.sleep(0.02)
+        time.sleep(SINK_S)
         super().write(cols, wall_s)
 
 
@@ -61,11 +64,14 @@ def test_slow_sink_keeps_queue_bounded_over_tcp():
     print(f"slow sink: {summary.estimates} estimates in {summary.wall_s:.1f} s, queue max {summary.queue_max}, "
           f"drops {summary.queue_drops}, peak traced memory {peak / 1e6:.1f} MB")
     assert summary.queue_max <= 64
-    assert summary.queue_drops > 200  # 4x real time offers ~1900 items/s; the sink takes <= 50 estimates/s
+    # counted against what the link delivered: every item queued was handled or dropped, and the
+    # queue dropped rather than grew (4x real time offers ~1900 items/s; the sink allows ~300)
+    assert source.offered == daemon.handled + summary.queue_drops, (source.offered, daemon.handled, source.queue_drops)
+    assert summary.queue_drops > source.offered / 4, (summary.queue_drops, source.offered)
     assert peak < 50e6
     # the sink's pace at most, and it kept being called all along (how many depends on the CPU left:
     # tracemalloc makes parsing ~10x slower; the TCP stream is parsed in slices so the loop stays fair)
-    assert 10 < summary.estimates <= 4.0 / 0.02 + 10
+    assert 10 < summary.estimates <= 4.0 / SINK_S + 10
     gaps = np.diff([daemon._t0, *sink.called_at])
     assert gaps.max() < 2.0, f"the sink went {gaps.max():.2f} s without a call"  # stalls of seconds: 19 s before
     assert len(sink.chunks) == len(sink.estimates) == summary.estimates

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import os
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,6 +127,40 @@ def test_udpout_fixed_local_port_rate_requests_and_both_mavlink_versions():
     assert len([s for s in samples if isinstance(s, PositionSample)]) == 1  # the stranger's was dropped
     assert src.counts["datagrams from an unexpected address"] == 1
     assert "connected" in events and "LOCAL_POSITION_NED 30 Hz accepted" in events and "rates measured" in events
+
+
+def test_a_stalled_loop_loses_no_datagram_the_kernel_buffer_holds():
+    """The UDP source asks for a 4 MiB kernel buffer (as granted: net.core.rmem_max caps it), so
+    telemetry that comes while the process is stalled waits there: a burst sized to the granted
+    buffer, sent while the loop is blocked, is read in full (the default buffer held about 200)."""
+    from service.sources.pymavlink_source import RECEIVE_BUFFER_BYTES
+
+    port = free_udp_port()
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    knob = Path("/proc/sys/net/core/rmem_max")
+    rmem_max = int(knob.read_text()) if knob.exists() else RECEIVE_BUFFER_BYTES
+
+    async def go():
+        src = PymavlinkSource(parse_connect(f"udpin://127.0.0.1:{port}"))
+        await src.open()
+        try:
+            assert src.receive_buffer is not None and src.receive_buffer >= min(RECEIVE_BUFFER_BYTES, rmem_max)
+            n = src.receive_buffer // 4096  # a 60-byte datagram costs the buffer well under 4 KiB
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+                for i in range(n):  # sent while the loop is blocked: nothing reads them yet
+                    tx.sendto(mav.attitude_encode(i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav), ("127.0.0.1", port))
+            for _ in range(200):
+                await asyncio.sleep(0.01)
+                if src.counts["datagrams"] >= n:
+                    break
+        finally:
+            await src.close()
+        return n, src.counts["datagrams"]
+
+    n, got = asyncio.run(go())
+    if rmem_max >= RECEIVE_BUFFER_BYTES:
+        assert n >= 1000, n  # a real burst: five times what the default buffer held
+    assert got == n, (got, n)
 
 
 @pytest.mark.slow

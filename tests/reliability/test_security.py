@@ -332,7 +332,10 @@ def test_commands_from_the_link_change_nothing(frames, tmp_path, signed):
         faultproxy.Daemon = orig
         peer.close()
     assert snap["before"] == _config(daemon)
-    assert len(sink.estimates) > 200
+    # the stream flowed through it all: the positions that arrived (UDP may drop some on a loaded
+    # machine, counted against what came) were estimated
+    got = daemon.samples["PositionSample"]
+    assert got > 50 and len(sink.estimates) >= 0.9 * got, (len(sink.estimates), got)
     parser = mavlink2.MAVLink(None)
     if signed:
         Signing(key).apply(parser)

@@ -55,6 +55,7 @@ def build_kernels(lib: Path) -> list[Path]:
     if os.environ.get("PI_OBSERVER_BUILD_KERNELS", "1") == "0":
         print("pi-observer build: PI_OBSERVER_BUILD_KERNELS=0: kernels not compiled", file=sys.stderr)
         return []
+    seeded = _seed_from_tree(lib)
     env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")}
     env.update(PYTHONPATH=str(lib), PYTHONDONTWRITEBYTECODE="1")
     with tempfile.TemporaryDirectory() as work:
@@ -74,8 +75,26 @@ def build_kernels(lib: Path) -> list[Path]:
         print(f"pi-observer build: kernels not compiled ({tail}); the first run compiles them", file=sys.stderr)
         return []
     files = sorted(p for ext in ("nbi", "nbc") for p in lib.rglob(f"__pycache__/*.{ext}"))
-    print(f"pi-observer build: {len(files)} kernel cache files compiled in {r.stdout.strip()} s", file=sys.stderr)
+    print(f"pi-observer build: {len(files)} kernel cache files ({seeded} already compiled in the source tree) "
+          f"ready in {r.stdout.strip()} s", file=sys.stderr)
     return files
+
+
+KERNEL_PACKAGES = ("service", "pi_common", "sitl_plant")  # as service.runtime.PACKAGES
+
+
+def _seed_from_tree(lib: Path) -> int:
+    """Copy the kernels a checkout already compiled (its packages' __pycache__/*.nbi|*.nbc) into the
+    build folder: numba checks each against the source's content and the CPU, so valid ones load
+    and the build compiles only the rest. How many files."""
+    n = 0
+    for pkg in KERNEL_PACKAGES:
+        for f in sorted((ROOT / pkg).rglob("__pycache__/*.nb[ic]")):
+            out = lib / f.relative_to(ROOT)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(f, out)
+            n += 1
+    return n
 
 
 setup(cmdclass={"build_py": BuildPyWithDefaults})

@@ -37,6 +37,16 @@ PAPER_NOTE = ("the paper observer is the paper's observer exactly as written (eq
               "The flight observer is the one the service runs (docs/observer.md).")
 
 
+async def _quiet(daemon, still_s: float = 0.5, limit_s: float = 10.0) -> None:
+    """Until the daemon has taken nothing for ``still_s`` (its queue empty; at most ``limit_s``)."""
+    end = asyncio.get_running_loop().time() + limit_s
+    while True:
+        before = daemon.handled
+        await asyncio.sleep(still_s)
+        if (daemon.handled == before and daemon.source.queue.empty()) or asyncio.get_running_loop().time() > end:
+            return
+
+
 async def fly(cfg, sinks: list, scenario: str = "figure8", duration_s: float = 60.0, seed: int = 1,
               speed: float = 1.0, then=None, built=None):
     """The plant flies ``scenario`` over loopback MAVLink into the daemon ``pi-observer run`` builds
@@ -64,7 +74,7 @@ async def fly(cfg, sinks: list, scenario: str = "figure8", duration_s: float = 6
     try:
         await asyncio.wait([run, landed], return_when=asyncio.FIRST_COMPLETED)
         if not run.done():
-            await asyncio.sleep(0.5)  # the last datagrams in flight
+            await _quiet(daemon)  # the last datagrams in flight (a loaded machine: seconds late)
             if then is not None:
                 await then(daemon)
     finally:

@@ -46,6 +46,9 @@ def wheel(tmp_path_factory) -> Path:
             continue
         (src / f).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / f, src / f)
+    for f in (p for pkg in ("service", "pi_common", "sitl_plant") for p in (ROOT / pkg).rglob("__pycache__/*.nb[ic]")):
+        (src / f.relative_to(ROOT)).parent.mkdir(parents=True, exist_ok=True)  # the kernels this checkout compiled:
+        shutil.copy2(f, src / f.relative_to(ROOT))  # the build loads those still valid instead of compiling them
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "--no-index",
                         "-w", str(base / "dist"), str(src)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -126,9 +126,9 @@ def kernel_dispatchers() -> list:
     from numba.core.registry import CPUDispatcher
 
     from . import decode, epochs, estimator, reset_policy, scoring, wire
-    from .observer import _flight_kernel
+    from .observer import _flight_kernel, change
 
-    mods = (decode, epochs, estimator, reset_policy, scoring, wire, _flight_kernel)
+    mods = (decode, epochs, estimator, reset_policy, scoring, wire, _flight_kernel, change)
     return [f for m in mods for f in vars(m).values() if isinstance(f, CPUDispatcher)]
 
 

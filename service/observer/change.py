@@ -16,7 +16,8 @@ flight, the fast fit agreeing with it within ``agree``), a departure of the hove
 learned gain of the last agreement by more than ``threshold``, held for ``hold_s`` and over ``min_z``
 standard errors, is a change: it is reported once
 (``ChangeEvent``: the weight, old and new value, how sure) and the caller lets the observer learn the
-new gain afresh (``FlightObserver.relearn_gain``). Pure: numpy and floats, no I/O.
+new gain afresh (``FlightObserver.relearn_gain``). Pure: numpy and a numba kernel over the
+rows (one pass, as the observer's), no I/O.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from . import layout as L
 
@@ -85,108 +87,147 @@ class ChangeDetector:
 
     def reset(self) -> None:
         """Forget the fit and the arming (a restart of the observer's track)."""
-        self.sxx = self.sxy = self.syy = self.n = 0.0
-        self.air_s = 0.0
-        self.armed = False
-        self.onset: float | None = None
-        self.last: tuple[float, float] | None = None  # (t, v_up) of the previous usable sample
-        self.thrust = math.nan
-        self.t_thrust = -math.inf
-        self.cos_tilt = 1.0
-        self.k_fast = math.nan
-        self.k_ref = math.nan  # the learned gain when the fast fit last agreed with it
-        self.thr_level = 0.0  # the thrust's recent level in the air (0: none yet)
+        self.S = _new_state()
 
     def feed(self, rows: np.ndarray, ins: np.ndarray, ptr: np.ndarray, out: np.ndarray, flags: np.ndarray,
              W: np.ndarray, thrust_timeout_s: float = 1.0, first: bool = False) -> list[ChangeEvent]:
         """One call of the observer: its position rows, input rows and pointers (layout.py), output rows,
         flags and weights (K, 6). Returns the changes decided in it (also kept in ``events``); ``first``:
         stop at the first one (the caller then lets the observer relearn there and goes on)."""
-        found: list[ChangeEvent] = []
         c = self.cfg
-        for k in range(len(rows)):
-            if first and found:
-                break
-            for j in range(int(ptr[k]), int(ptr[k + 1])):
-                if ins[j, L.I_KIND] == L.KIND_THRUST:
-                    self.thrust, self.t_thrust = float(ins[j, L.I_VAL]), float(ins[j, L.I_T])
-                else:
-                    qx, qy = float(ins[j, L.I_VAL + 1]), float(ins[j, L.I_VAL + 2])
-                    self.cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
-            t = float(rows[k, L.P_T])
-            v_up = -float(out[k, L.O_VEL + 2])
-            usable = (out[k, L.O_PHASE] == L.PHASE_AIR and t - self.t_thrust <= thrust_timeout_s and not
-                      flags[k, L.F_RESTARTED] and self.cos_tilt >= self.cos_max and self.thrust > 0.0
-                      and math.isfinite(v_up) and abs(v_up) < c.max_climb_mps)
-            if usable and self.last is not None:
-                h = t - self.last[0]
-                lvl = self.thr_level
-                gain = min(h / c.thrust_level_s, 1.0)
-                self.thr_level = self.thrust if lvl <= 0.0 else lvl + gain * (self.thrust - lvl)
-                usable = abs(self.thrust / self.thr_level - 1.0) < c.thrust_band and (
-                    not math.isfinite(self.k_ref) or abs(self.thrust * self.k_ref / c.gravity - 1.0) < c.hover_band)
-            elif usable and self.thr_level <= 0.0:
-                self.thr_level = self.thrust
-            if not usable:
-                self.last = None
-                continue
-            if self.last is not None:
-                h = t - self.last[0]
-                if 0.0 < h <= 1.0:
-                    drag_d = float(W[k, 3])
-                    self._fit(h, v_up - self.last[1] + (c.gravity - drag_d * v_up) * h, self.thrust * self.cos_tilt * h)
-                    self.air_s += h
-                    e = self._judge(t, float(W[k, 0]), k)
-                    if e is not None:
-                        found.append(e)
-            self.last = (t, v_up)
+        ev = np.empty((max(len(rows), 1), 6))
+        n = _feed(self.S, self._C, rows, ins, np.ascontiguousarray(ptr, dtype=np.int64), out, flags, W,
+                  float(thrust_timeout_s), bool(first), ev)
+        found = [ChangeEvent(float(t), "gain", float(old), float(new), c.gravity / float(old), c.gravity / float(new),
+                             float(z), float(onset), int(row)) for t, old, new, z, onset, row in ev[:n]]
         self.events.extend(found)
         return found
 
-    def state(self) -> dict:
+    def state(self) -> np.ndarray:
         """A copy of the detector's state (``set_state`` goes back to it; the events are kept apart)."""
-        return {k: v for k, v in vars(self).items() if k not in ("cfg", "events", "cos_max")}
+        return self.S.copy()
 
-    def set_state(self, state: dict) -> None:
-        vars(self).update(state)
+    def set_state(self, state: np.ndarray) -> None:
+        self.S[:] = state
 
-    def _fit(self, h: float, y: float, x: float) -> None:
-        lam = math.exp(-h / self.cfg.memory_s)
-        self.sxx = lam * self.sxx + x * x
-        self.sxy = lam * self.sxy + x * y
-        self.syy = lam * self.syy + y * y
-        self.n = lam * self.n + 1.0
-        self.k_fast = self.sxy / self.sxx if self.sxx > 0.0 else math.nan
-
-    def _stderr(self) -> float:
-        """Standard error of the fast fit (residual spread over the regressor's sum of squares)."""
-        if self.n < 3.0 or self.sxx <= 0.0:
-            return math.inf
-        rss = max(self.syy - self.sxy * self.sxy / self.sxx, 0.0)
-        return math.sqrt(rss / (self.n - 1.0) / self.sxx)
-
-    def _judge(self, t: float, k_slow: float, row: int) -> ChangeEvent | None:
+    @property
+    def _C(self) -> np.ndarray:
         c = self.cfg
-        kf = self.k_fast
-        if not (math.isfinite(kf) and kf > 0.0 and k_slow > 0.0):
-            return None
-        if abs(k_slow / kf - 1.0) < c.agree:  # they agree: the reference follows the learned gain
-            if self.air_s >= c.settle_s:
-                self.armed = True
-            self.k_ref = k_slow
-        if not self.armed:
-            return None
-        # the learned gain itself moves towards a new vehicle (fast in a steady hover): the departure is
-        # measured from the reference, the learned gain when the two last agreed
-        dev = self.k_ref / kf - 1.0  # relative change of the hover thrust (gravity / gain)
-        if abs(dev) <= c.threshold:
-            self.onset = None
-            return None
-        if self.onset is None:
-            self.onset = t
-        z = abs(kf - self.k_ref) / self._stderr()
-        if t - self.onset < c.hold_s or z < c.min_z:
-            return None
-        e = ChangeEvent(t, "gain", self.k_ref, kf, c.gravity / self.k_ref, c.gravity / kf, z, self.onset, row)
-        self.armed, self.onset, self.air_s = False, None, 0.0  # re-arms once the new gain has settled
-        return e
+        return np.array([c.memory_s, c.threshold, c.hold_s, c.min_z, c.settle_s, c.agree, self.cos_max,
+                         c.thrust_band, c.thrust_level_s, c.max_climb_mps, c.hover_band, c.gravity])
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.S[_ARMED])
+
+    @property
+    def k_ref(self) -> float:
+        """The learned gain when the fast fit last agreed with it (NaN: not yet)."""
+        return float(self.S[_K_REF])
+
+    @property
+    def k_fast(self) -> float:
+        return float(self.S[_K_FAST])
+
+
+# The detector's state, one float array (compiled kernel): the fit's sums, the arming, the last sample.
+(_SXX, _SXY, _SYY, _N, _AIR_S, _ARMED, _ONSET, _LAST_T, _LAST_V, _THRUST, _T_THRUST, _COS_TILT, _K_FAST, _K_REF,
+ _THR_LEVEL) = range(15)
+# The settings (ChangeDetector._C), in this order.
+(_MEMORY, _THRESHOLD, _HOLD, _MIN_Z, _SETTLE, _AGREE, _COS_MAX, _THRUST_BAND, _LEVEL_S, _MAX_CLIMB, _HOVER_BAND,
+ _G) = range(12)
+
+
+def _new_state() -> np.ndarray:
+    S = np.zeros(15)
+    S[_ONSET] = S[_LAST_T] = S[_LAST_V] = S[_THRUST] = S[_K_FAST] = S[_K_REF] = math.nan
+    S[_T_THRUST] = -math.inf
+    S[_COS_TILT] = 1.0
+    return S
+
+
+@njit(cache=True)
+def _stderr(S) -> float:
+    """Standard error of the fast fit (residual spread over the regressor's sum of squares)."""
+    if S[_N] < 3.0 or S[_SXX] <= 0.0:
+        return math.inf
+    rss = max(S[_SYY] - S[_SXY] * S[_SXY] / S[_SXX], 0.0)
+    return math.sqrt(rss / (S[_N] - 1.0) / S[_SXX])
+
+
+@njit(cache=True)
+def _feed(S, C, rows, ins, ptr, out, flags, W, thrust_timeout_s, first, ev) -> int:
+    """The detector over one observer call (see the module docstring); the decided changes into ``ev``
+    as rows (t, old, new, z, onset, row); returns how many."""
+    n = 0
+    for k in range(rows.shape[0]):
+        if first and n:
+            break
+        for j in range(ptr[k], ptr[k + 1]):
+            if ins[j, L.I_KIND] == L.KIND_THRUST:
+                S[_THRUST], S[_T_THRUST] = ins[j, L.I_VAL], ins[j, L.I_T]
+            else:
+                qx, qy = ins[j, L.I_VAL + 1], ins[j, L.I_VAL + 2]
+                S[_COS_TILT] = 1.0 - 2.0 * (qx * qx + qy * qy)
+        t = rows[k, L.P_T]
+        v_up = -out[k, L.O_VEL + 2]
+        usable = (out[k, L.O_PHASE] == L.PHASE_AIR and t - S[_T_THRUST] <= thrust_timeout_s
+                  and not flags[k, L.F_RESTARTED] and S[_COS_TILT] >= C[_COS_MAX] and S[_THRUST] > 0.0
+                  and math.isfinite(v_up) and abs(v_up) < C[_MAX_CLIMB])
+        has_last = not math.isnan(S[_LAST_T])
+        if usable and has_last:
+            h = t - S[_LAST_T]
+            lvl = S[_THR_LEVEL]
+            gain = min(h / C[_LEVEL_S], 1.0)
+            S[_THR_LEVEL] = S[_THRUST] if lvl <= 0.0 else lvl + gain * (S[_THRUST] - lvl)
+            usable = abs(S[_THRUST] / S[_THR_LEVEL] - 1.0) < C[_THRUST_BAND] and (
+                not math.isfinite(S[_K_REF]) or abs(S[_THRUST] * S[_K_REF] / C[_G] - 1.0) < C[_HOVER_BAND])
+        elif usable and S[_THR_LEVEL] <= 0.0:
+            S[_THR_LEVEL] = S[_THRUST]
+        if not usable:
+            S[_LAST_T] = S[_LAST_V] = math.nan
+            continue
+        if has_last:
+            h = t - S[_LAST_T]
+            if 0.0 < h <= 1.0:
+                drag_d = W[k, 3]
+                y = v_up - S[_LAST_V] + (C[_G] - drag_d * v_up) * h
+                x = S[_THRUST] * S[_COS_TILT] * h
+                lam = math.exp(-h / C[_MEMORY])  # the fit, with exponential forgetting
+                S[_SXX] = lam * S[_SXX] + x * x
+                S[_SXY] = lam * S[_SXY] + x * y
+                S[_SYY] = lam * S[_SYY] + y * y
+                S[_N] = lam * S[_N] + 1.0
+                S[_K_FAST] = S[_SXY] / S[_SXX] if S[_SXX] > 0.0 else math.nan
+                S[_AIR_S] += h
+                if _judge(S, C, t, W[k, 0]):
+                    ev[n, 0], ev[n, 1], ev[n, 2] = t, S[_K_REF], S[_K_FAST]
+                    ev[n, 3], ev[n, 4], ev[n, 5] = abs(S[_K_FAST] - S[_K_REF]) / _stderr(S), S[_ONSET], k
+                    n += 1
+                    S[_ARMED], S[_ONSET], S[_AIR_S] = 0.0, math.nan, 0.0  # re-arms once the new gain has settled
+        S[_LAST_T], S[_LAST_V] = t, v_up
+    return n
+
+
+@njit(cache=True)
+def _judge(S, C, t, k_slow) -> bool:
+    """A change decided now (the state's onset and arming move; the caller resets them on True)."""
+    kf = S[_K_FAST]
+    if not (math.isfinite(kf) and kf > 0.0 and k_slow > 0.0):
+        return False
+    if abs(k_slow / kf - 1.0) < C[_AGREE]:  # they agree: the reference follows the learned gain
+        if S[_AIR_S] >= C[_SETTLE]:
+            S[_ARMED] = 1.0
+        S[_K_REF] = k_slow
+    if S[_ARMED] == 0.0:
+        return False
+    # the learned gain itself moves towards a new vehicle (fast in a steady hover): the departure is
+    # measured from the reference, the learned gain when the two last agreed
+    dev = S[_K_REF] / kf - 1.0  # relative change of the hover thrust (gravity / gain)
+    if abs(dev) <= C[_THRESHOLD]:
+        S[_ONSET] = math.nan
+        return False
+    if math.isnan(S[_ONSET]):
+        S[_ONSET] = t
+    z = abs(kf - S[_K_REF]) / _stderr(S)
+    return not (t - S[_ONSET] < C[_HOLD] or z < C[_MIN_Z])

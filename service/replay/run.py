@@ -39,6 +39,9 @@ NOT_STARTED = "not started"  # ... of a file that was still waiting when the sto
 _STOP = threading.Event()
 
 
+REPLAY_PATH_EVERY = 100  # estimates per strip of the recording's 3D path (the live sink: 10)
+
+
 class Interrupted(Exception):
     """Raised inside the replay loop when a stop was requested."""
 
@@ -502,8 +505,11 @@ def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: Repla
     if rrd:
         from ..sinks.rerun_sink import RerunSink
 
+        # the whole log at once: the 3D path in strips of REPLAY_PATH_EVERY estimates (joined, the same
+        # path), where a live link draws one every 10 as they come (one strip costs the SDK ~25 us)
         opened.append(("--rrd", rrd, RerunSink(f"save:{rrd}", app_id="pi-observer-replay",
-                                               paper=cols.paper_vel_ned is not None, gravity=gravity)))
+                                               paper=cols.paper_vel_ned is not None, gravity=gravity,
+                                               path_every=REPLAY_PATH_EVERY)))
     if csv_path:
         from ..sinks.csv_sink import CsvSink
 

@@ -109,8 +109,8 @@ def main(argv=None) -> int:
     lat.add_argument("--no-rerun", dest="rerun", action="store_false", help=argparse.SUPPRESS)  # the old name
     add_paper(lat, False, " (default off)")
     lat.add_argument("--firmware", choices=("px4", "ardupilot"),
-                     help="instead: real firmware SITL at real time (needs root and ../shared/firmware), one "
-                          "flight at the daemon's default rates and one with attitude asked at 250 Hz")
+                     help="instead: real firmware SITL (at the harness's 5x; needs root and ../shared/firmware), "
+                          "one flight at the daemon's default rates and one with attitude asked at 250 Hz")
     lat.add_argument("--out", metavar="DIR", help="with --firmware: keep the flights there")
     lat.add_argument("--json", action="store_true", help="with --firmware: a JSON array as the last line")
     lat.set_defaults(func=cmd_latency)

@@ -1,13 +1,14 @@
 """``scripts/bench latency --firmware px4|ardupilot``: the live path against real autopilot firmware.
 
-One flight of the firmware (its SITL at real time, in its own network namespace: pi_tools/firmware)
-per rate set, the daemon unmodified on the companion port with every sink of a flight (CSV, the
-Rerun recording, the link capture). The figures are the daemon's own (its ``summary`` log line):
-datagram arrival -> every sink done, and arrival -> estimate, over the flight's last 4096
-estimates; its queue's largest depth. Rate sets: ``own`` (the daemon's default requests: the
-rates a link would give it) and ``fast`` (attitude asked at 250 Hz and positions at 50 Hz by
-SET_MESSAGE_INTERVAL: as fast as the firmware streams on a loopback link; the rates it measured
-are printed).
+One flight of the firmware (its SITL at the harness's speed-up, 5x: every stream comes five times
+as often per wall second as the autopilot's clock says, a harder load than real time; in its own
+network namespace: pi_tools/firmware) per rate set, the daemon unmodified on the companion port
+with every sink of a flight (CSV, the Rerun recording, the link capture). The figures are the
+daemon's own (its ``summary`` log line): datagram arrival -> every sink done, and arrival ->
+estimate, over the flight's last 4096 estimates; its queue's largest depth. Rate sets: ``own``
+(the daemon's default requests: the rates a link would give it) and ``fast`` (attitude asked at
+250 Hz and positions at 50 Hz by SET_MESSAGE_INTERVAL: as fast as the firmware streams on a
+loopback link; the rates it measured are printed).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from pathlib import Path
 
 FAST_RATES = {"ATTITUDE": 250.0, "ATTITUDE_QUATERNION": 250.0, "LOCAL_POSITION_NED": 50.0}
 RATE_SETS = {"own": {}, "fast": FAST_RATES}
+SPEEDUP = 5.0  # the harness's (its plans and the grid were flown so); at 1x PX4 SIH's offboard hand-over
+# failed here (failsafe within 10 s of the switch), not investigated yet
 
 
 def _summary(daemon_log: Path) -> dict | None:
@@ -47,7 +50,7 @@ def _measured(daemon_log: Path) -> str:
 
 
 def run_latency_firmware(firmware: str, plan: str = "quick", out: str | None = None) -> list[dict]:
-    """One real-time flight per rate set; prints and returns the figures."""
+    """One flight per rate set; prints and returns the figures."""
     from pi_tools.firmware import sandbox
     from pi_tools.firmware.session import SessionSpec, fly
 
@@ -58,7 +61,7 @@ def run_latency_firmware(firmware: str, plan: str = "quick", out: str | None = N
     rows = []
     for name, rates in RATE_SETS.items():
         t0 = time.monotonic()
-        res = fly(SessionSpec(firmware, plan=plan, speedup=1.0, rates=rates, timeout_s=400.0), base / name)
+        res = fly(SessionSpec(firmware, plan=plan, speedup=SPEEDUP, rates=rates, timeout_s=400.0), base / name)
         log = base / name / "daemon.log"
         s = _summary(log) if log.is_file() else None
         row = {"firmware": firmware, "rates": name, "requested": rates, "ok": res.ok, "error": res.error,
@@ -80,7 +83,7 @@ def _ms(d: dict | None) -> str:
 
 
 def format_row(r: dict) -> str:
-    head = f"{r['firmware']} at real time, rates {r['rates']} ({r['requested'] or 'the daemon defaults'})"
+    head = f"{r['firmware']} at {SPEEDUP:g}x, rates {r['rates']} ({r['requested'] or 'the daemon defaults'})"
     if not r["ok"] and r["sinks_done"] is None:
         return f"{head}: the flight failed: {r['error']}"
     return "\n".join([

@@ -121,7 +121,7 @@ def test_mavsdk_source_end_to_end(position_time, tmp_path):
     # beside the install tests on the other worker (0.311), and at 1x with the plant a thread of this
     # process (its GIL shared with the daemon) beside a wheel's kernel compile (0.309)
     speed = SPEED / 2
-    plant = ProcessPlant(f"udpin:127.0.0.1:{free_udp_port()}", speed=speed, duration_s=FLIGHT_S + 8)
+    plant = ProcessPlant(f"udpin:127.0.0.1:{free_udp_port()}", speed=speed, duration_s=FLIGHT_S + 4)
     collect = Collect()
     rrd = tmp_path / "run.rrd"
     source = MavsdkSource(parse_connect(f"udpout://127.0.0.1:{plant.port}"), rates_hz=RATES,

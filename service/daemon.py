@@ -24,12 +24,16 @@ import numpy as np
 
 from .estimates import TruthColumns
 from .estimator import Estimator
-from .samples import GroundTruth, PositionSample
+from .sample_columns import SampleColumns
+from .samples import AttitudeSample, GroundTruth, LandedState, PositionSample, ThrustSample
 from .sinks.base import Sink, SinkSet
 from .sources.base import LinkEvent, Received, Source, parse_connect
 
 log = logging.getLogger("pi_observer.daemon")
 YIELD_EVERY = 16  # items handled between forced yields, so I/O is read while the queue is busy
+BATCH_MIN = 16  # this many queued (the loop has fallen behind): they are handled as one batch ...
+BATCH_MAX = 512  # ... of at most this many items
+_BATCHED = (PositionSample, AttitudeSample, ThrustSample, LandedState, GroundTruth)  # what push_columns takes
 WAITING_EVERY_S = 30.0  # how often the waiting reason is logged again while it lasts
 _SAMPLE_WORDS = {"AttitudeSample": "attitude", "ThrustSample": "thrust", "LandedState": "land detector",
                  "GroundTruth": "truth"}
@@ -226,12 +230,19 @@ class Daemon:
 
     async def _consume(self) -> None:
         n = 0
+        q = self.source.queue
         async for rx in self.source:
-            self.handle(rx)
-            n += 1
+            if q.qsize() >= BATCH_MIN and self.estimator.paper is None:  # behind: the queue as one batch
+                batch = [rx] + [q.get_nowait() for _ in range(min(q.qsize(), BATCH_MAX - 1))]
+                self.handle_batch(batch)
+                n += len(batch)
+            else:
+                self.handle(rx)
+                n += 1
             if self._written and self.source.queue.empty():
                 self._tick_sinks()  # nothing waits: the sinks' deferred work now (the viewer logs what it held)
-            if n % YIELD_EVERY == 0:
+            if n >= YIELD_EVERY:
+                n = 0
                 await asyncio.sleep(0)
 
     def _tick_sinks(self) -> None:
@@ -267,12 +278,7 @@ class Daemon:
             if self.estimator.counts[f"error: {type(exc).__name__}"] == 1:
                 log.exception("estimator error (logged once, counted)")
             return
-        if len(self.estimator.changes) > self._changes_told:
-            for e in self.estimator.changes[self._changes_told:]:
-                self._event(e.text(), "warning", e.t_s, kind="airframe change", weight=e.weight, old=round(e.old, 4),
-                            new=round(e.new, 4), hover_old=round(e.hover_old, 4), hover_new=round(e.hover_new, 4),
-                            z=round(e.z, 1))
-            self._changes_told = len(self.estimator.changes)
+        self._tell_changes()
         if est is None:
             return
         self.estimates += 1
@@ -280,6 +286,69 @@ class Daemon:
         self.sinks.write(est, time.time())
         self.latency.add(time.perf_counter_ns() - rx.arrival_ns)
         self._written = True
+
+    def handle_batch(self, rxs: list[Received]) -> None:
+        """Several items at once, when the loop has fallen behind: the samples between link events
+        through ``Estimator.push_columns`` (the same estimates as one ``handle`` each, in one
+        compiled call), their estimates to the sinks as one write; latency per estimate."""
+        run: list[Received] = []
+        for rx in rxs:
+            if isinstance(rx.item, LinkEvent) or type(rx.item) not in _BATCHED:
+                self._handle_run(run)
+                run = []
+                self.handle(rx)
+            else:
+                run.append(rx)
+        self._handle_run(run)
+
+    def _handle_run(self, run: list[Received]) -> None:
+        if not run:
+            return
+        if len(run) == 1:
+            self.handle(run[0])
+            return
+        arrival: dict[float, int] = {}
+        for rx in run:
+            item = rx.item
+            self.handled += 1
+            self.samples[type(item).__name__] += 1
+            if isinstance(item, PositionSample):
+                self._position_arrived()
+                arrival.setdefault(item.t_s, rx.arrival_ns)
+            elif isinstance(item, GroundTruth):
+                self.sinks.truth(TruthColumns.of(item), time.time())
+                self._written = True
+        try:
+            est = self.estimator.push_columns(SampleColumns.from_samples(
+                [rx.item for rx in run if not isinstance(rx.item, LinkEvent)]))  # (none is: see handle_batch)
+        except Exception as exc:  # as handle(): counted, logged once, the service goes on
+            self.estimator.counts[f"error: {type(exc).__name__}"] += 1
+            if self.estimator.counts[f"error: {type(exc).__name__}"] == 1:
+                log.exception("estimator error (logged once, counted)")
+            return
+        self._tell_changes()
+        if est is None or not len(est):
+            return
+        self.estimates += len(est)
+        now = time.perf_counter_ns()
+        first = run[0].arrival_ns
+        born = [arrival.get(float(t), first) for t in est.t_s]
+        for a in born:
+            self.latency_estimate.add(now - a)
+        self.sinks.write(est, time.time())
+        now = time.perf_counter_ns()
+        for a in born:
+            self.latency.add(now - a)
+        self._written = True
+
+    def _tell_changes(self) -> None:
+        """The airframe changes the estimator decided since the last call, to the log and every sink."""
+        if len(self.estimator.changes) > self._changes_told:
+            for e in self.estimator.changes[self._changes_told:]:
+                self._event(e.text(), "warning", e.t_s, kind="airframe change", weight=e.weight, old=round(e.old, 4),
+                            new=round(e.new, 4), hover_old=round(e.hover_old, 4), hover_new=round(e.hover_new, 4),
+                            z=round(e.z, 1))
+            self._changes_told = len(self.estimator.changes)
 
     def _event(self, text: str, level: str = "info", t_s: float | None = None, **fields) -> None:
         log.log(logging.getLevelName(level.upper()), text, extra={"fields": fields})

@@ -134,3 +134,42 @@ def test_log_formats_are_one_parseable_line():
     assert "waited_s=2.5" in line and "level=warning" in line
     d = json.loads(JsonFormatter().format(rec))
     assert d["msg"] == "link lost" and d["n"] == 3 and d["level"] == "warning"
+
+
+def test_a_daemon_behind_handles_the_queue_in_batches_with_the_same_estimates(tmp_path):
+    """When the loop falls behind (BATCH_MIN queued) the daemon takes what is queued as one batch
+    (Estimator.push_columns): the same estimates bit for bit, the same counts, every item handled
+    once, as one handle() each; link events keep their place between the samples."""
+    from pi_tools.reliability.fuzz import plant_frames
+    from service.daemon import BATCH_MAX
+    from service.replay.tlog_reader import TlogSource
+    from service.sources.base import LinkEvent
+
+    tlog = tmp_path / "f8.tlog"
+    plant_frames(20.0, seed=2, tlog=tlog)
+    items = list(TlogSource(tlog))
+    items.insert(len(items) // 3, LinkEvent("link", "a note between samples"))
+    rxs = [Received(it, 1_000 + k) for k, it in enumerate(items)]
+
+    def through(batch: int):
+        sink = Collect()
+        d = Daemon(Scripted(), Estimator(), [sink])
+        if batch == 1:
+            for rx in rxs:
+                d.handle(rx)
+        else:
+            for a in range(0, len(rxs), batch):
+                d.handle_batch(rxs[a:a + batch])
+        return d, sink
+
+    one, s1 = through(1)
+    for batch in (37, BATCH_MAX):
+        many, s2 = through(batch)
+        e1, e2 = s1.estimates, s2.estimates
+        assert len(e1) > 500 and len(e1) == len(e2) == one.estimates == many.estimates
+        assert np.array_equal(e1.t_s, e2.t_s) and np.array_equal(e1.vel_ned, e2.vel_ned)
+        assert np.array_equal(e1.weights, e2.weights)
+        assert one.handled == many.handled == len(rxs) and one.samples == many.samples
+        assert dict(one.estimator.counts) == dict(many.estimator.counts)
+        assert [t for _, t in s1.events] == [t for _, t in s2.events]
+        assert len(many.latency.figures_ms()) and many.latency.figures_ms()["p50_ms"] is not None

@@ -7,9 +7,11 @@ installed package reads those copies; a checkout or an editable install reads ``
 
 The build also compiles the observer's kernels into the build folder (``service.runtime.
 build_kernels``: numba's cache, keyed by source content and CPU), so that the wheel ships them and
-an install on this machine serves at once instead of compiling for a minute. Best effort: when it
-cannot (no numba in the build environment, PI_OBSERVER_BUILD_KERNELS=0) the wheel ships without
-them and the first run compiles, as before.
+an install on this machine serves at once instead of compiling for a minute. It needs the runtime
+dependencies in the build environment: ``pip wheel --no-build-isolation .`` (or ``pip install
+--no-build-isolation .``) in an environment that has them, as ``scripts/bench start`` and
+tests/test_install.py build; an isolated build has only setuptools, so it says so and the wheel
+ships without them (the first run compiles, as before); so does PI_OBSERVER_BUILD_KERNELS=0.
 """
 
 import os
@@ -42,7 +44,8 @@ class BuildPyWithDefaults(build_py):
             out = Path(self.build_lib) / rel
             out.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, out)
-        self.kernels = build_kernels(Path(self.build_lib).resolve())
+        if not getattr(self, "editable_mode", False):  # an editable install's kernels cache in the checkout
+            self.kernels = build_kernels(Path(self.build_lib).resolve())
 
     def get_outputs(self, include_bytecode: bool = True) -> list[str]:
         return (super().get_outputs(include_bytecode) + [str(Path(self.build_lib) / rel) for _, rel in bundled_files()]

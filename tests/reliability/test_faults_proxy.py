@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faultproxy import FaultProxy, epochs, fly, free_udp_port, plant, recovery_s, rmse_between, run_with
+from faultproxy import FaultProxy, epochs, errors, fly, free_udp_port, plant, recovery_s, rmse_between, run_with
 
 from service.estimates import EstimateColumns
 from service.estimator import Estimator
@@ -139,8 +139,10 @@ def test_link_dies_and_comes_back():
 
     _daemon, summary, sink, counts = _flight(during=during, speed=speed, duration_s=before + outage + after)
     rec = recovery_s(sink.estimates, sink.truths, marks["back_t"], BOUND_MPS)
+    t, err = errors(sink.estimates, sink.truths)
     print(f"\nlink dead {outage:g} s: recovered in {rec:.2f} s (error < {BOUND_MPS} m/s after that); "
-          f"link losses {summary.link_losses}, longest outage {summary.longest_outage_s:.1f} s; proxy {dict(counts)}")
+          f"link losses {summary.link_losses}, longest outage {summary.longest_outage_s:.1f} s; proxy {dict(counts)}; "
+          f"back at {marks['back_t']:.2f} s; the last errors {np.round(err[-8:], 2)} at {np.round(t[-8:], 2)}")
     assert summary.link_losses == 1 and summary.longest_outage_s >= outage - 0.5
     assert rec <= RECOVER_S
 

@@ -11,10 +11,11 @@ before anything imports numba.
 A wheel built from the checkout ships the kernels compiled when it was built (``setup.py`` runs
 ``build_kernels`` in its build folder: the packages' ``__pycache__/*.nbi|*.nbc``). numba keys its
 cache by the source file's content (sha256), the compiled code's signature and the machine's CPU,
-so an install on the machine that built it (``pip install .``) loads them instead of compiling:
-the daemon serves in seconds, not a minute. Where numba caches elsewhere (NUMBA_CACHE_DIR: the
-sandboxed unit), ``seed_numba_cache`` copies them there first. Another CPU, or another numba,
-simply compiles, as before.
+so an install on the machine that built it loads them instead of compiling: the daemon serves in
+seconds, not a minute (the build needs the runtime dependencies: ``pip install
+--no-build-isolation .``; an isolated build cannot compile, says so, and ships none). Where
+numba caches elsewhere (NUMBA_CACHE_DIR: the sandboxed unit), ``seed_numba_cache`` copies them
+there first. Another CPU, or another numba, simply compiles, as before.
 """
 
 from __future__ import annotations

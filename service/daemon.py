@@ -274,9 +274,7 @@ class Daemon:
         try:
             est = self.estimator.push(item)
         except Exception as exc:  # the estimator is pure and tested; never let one sample stop the service
-            self.estimator.counts[f"error: {type(exc).__name__}"] += 1
-            if self.estimator.counts[f"error: {type(exc).__name__}"] == 1:
-                log.exception("estimator error (logged once, counted)")
+            self._estimator_failed(exc)
             return
         self._tell_changes()
         if est is None:
@@ -322,9 +320,7 @@ class Daemon:
             est = self.estimator.push_columns(SampleColumns.from_samples(
                 [rx.item for rx in run if not isinstance(rx.item, LinkEvent)]))  # (none is: see handle_batch)
         except Exception as exc:  # as handle(): counted, logged once, the service goes on
-            self.estimator.counts[f"error: {type(exc).__name__}"] += 1
-            if self.estimator.counts[f"error: {type(exc).__name__}"] == 1:
-                log.exception("estimator error (logged once, counted)")
+            self._estimator_failed(exc)
             return
         self._tell_changes()
         if est is None or not len(est):
@@ -340,6 +336,13 @@ class Daemon:
         for a in born:
             self.latency.add(now - a)
         self._written = True
+
+    def _estimator_failed(self, exc: Exception) -> None:
+        """An estimator error: counted by type, logged the first time."""
+        key = f"error: {type(exc).__name__}"
+        self.estimator.counts[key] += 1
+        if self.estimator.counts[key] == 1:
+            log.exception("estimator error (logged once, counted)")
 
     def _tell_changes(self) -> None:
         """The airframe changes the estimator decided since the last call, to the log and every sink."""

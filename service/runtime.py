@@ -138,7 +138,6 @@ def warm_kernels() -> float:
     path runs: the observer, the decoder and the input policy. Returns the seconds it took."""
     import time
 
-    seed_numba_cache()
     from . import decode, estimator
     from .observer import flight
 

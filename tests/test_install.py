@@ -14,8 +14,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
-import sysconfig
 import threading
 import time
 import zipfile
@@ -23,51 +21,30 @@ from pathlib import Path
 
 import pytest
 
+from pi_tools.bench.start import build_wheel, make_venv
+
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "config" / "pi-observer.service"
 pytestmark = pytest.mark.slow
 
 
-def _checkout_files() -> list[str]:
-    r = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                       capture_output=True, timeout=60)
-    if r.returncode != 0:
-        pytest.skip("not a git checkout: cannot list the files a wheel is built from")
-    return [f for f in r.stdout.decode().split("\0") if f and (ROOT / f).is_file()]
-
-
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
-    """pi-observer's wheel, built offline from a copy of the checkout (the checkout stays clean)."""
-    base = tmp_path_factory.mktemp("build")
-    src = base / "src"
-    for f in _checkout_files():
-        if f.startswith(("docs/", "tests/")):
-            continue
-        (src / f).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(ROOT / f, src / f)
-    for f in (p for pkg in ("service", "pi_common", "sitl_plant") for p in (ROOT / pkg).rglob("__pycache__/*.nb[ic]")):
-        (src / f.relative_to(ROOT)).parent.mkdir(parents=True, exist_ok=True)  # the kernels this checkout compiled:
-        shutil.copy2(f, src / f.relative_to(ROOT))  # the build loads those still valid instead of compiling them
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "--no-index",
-                        "-w", str(base / "dist"), str(src)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    (whl,) = (base / "dist").glob("pi_observer-*.whl")
-    return whl
+    """pi-observer's wheel, built offline from a copy of the checkout (the checkout stays clean),
+    with the kernels this checkout compiled (the build reuses those still valid)."""
+    if subprocess.run(["git", "rev-parse"], cwd=ROOT, capture_output=True, timeout=60).returncode != 0:
+        pytest.skip("not a git checkout: cannot list the files a wheel is built from")
+    try:
+        return build_wheel(tmp_path_factory.mktemp("build"), reuse_kernels=True)[0]
+    except RuntimeError as exc:
+        pytest.fail(str(exc))
 
 
 @pytest.fixture(scope="module")
 def venv(wheel, tmp_path_factory) -> Path:
     """A fresh venv with the wheel installed (not editable); dependencies from this .venv via a .pth."""
     root = tmp_path_factory.mktemp("install") / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(root)], check=True, timeout=120)
-    ask = "import sysconfig; print(sysconfig.get_paths()['purelib'])"
-    purelib = Path(subprocess.run([str(root / "bin" / "python"), "-c", ask],
-                                  capture_output=True, text=True, check=True).stdout.strip())
-    (purelib / "_deps_from_dev_venv.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    r = subprocess.run([sys.executable, "-m", "pip", "--python", str(root / "bin" / "python"), "install", "-q",
-                        "--no-deps", "--no-index", str(wheel)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
+    make_venv(root, wheel)
     return root
 
 

@@ -51,16 +51,22 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def build_wheel(work: Path) -> tuple[Path, float]:
+def build_wheel(work: Path, reuse_kernels: bool = False) -> tuple[Path, float]:
     """A wheel of the checkout (tracked and untracked-not-ignored files, not docs/ or tests/),
-    built offline with this interpreter; (wheel, seconds)."""
+    built offline with this interpreter; (wheel, seconds). ``reuse_kernels``: the kernels this
+    checkout compiled travel with the copy (the build loads those still valid: seconds, not a
+    minute; tests/test_install.py), else the build compiles them all, as a fresh install's does."""
+    from service.runtime import PACKAGES
+
     src = work / "src"
     files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
                            capture_output=True, check=True, timeout=60).stdout.decode().split("\0")
-    for f in files:
-        if f and not f.startswith(("docs/", "tests/")) and (ROOT / f).is_file():
-            (src / f).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / f, src / f)
+    copies = [f for f in files if f and not f.startswith(("docs/", "tests/")) and (ROOT / f).is_file()]
+    if reuse_kernels:
+        copies += [str(p.relative_to(ROOT)) for pkg in PACKAGES for p in (ROOT / pkg).rglob("__pycache__/*.nb[ic]")]
+    for f in copies:
+        (src / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / f, src / f)
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "--no-index",
                         "-w", str(work / "dist"), str(src)], capture_output=True, text=True, timeout=1800)

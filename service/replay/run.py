@@ -506,7 +506,7 @@ def _write_outputs(rep: FileReport, cols: EstimateColumns, truth, options: Repla
         from ..sinks.rerun_sink import RerunSink
 
         # the whole log at once: the 3D path in strips of REPLAY_PATH_EVERY estimates (joined, the same
-        # path), where a live link draws one every 10 as they come (one strip costs the SDK ~25 us)
+        # path), where a live link draws one every 10 as they come (one strip costs the SDK ~30 us)
         opened.append(("--rrd", rrd, RerunSink(f"save:{rrd}", app_id="pi-observer-replay",
                                                paper=cols.paper_vel_ned is not None, gravity=gravity,
                                                path_every=REPLAY_PATH_EVERY)))

@@ -16,6 +16,8 @@ at its own time. Policy (docs/observer.md, "Reset policy"):
   reset also forgets the clock, so a run of stale positions before it does not carry over);
 - a gap longer than the flight observer's ``gap_s`` restarts its filters (counted there);
 - a sample the observer rejects (non-finite) is skipped and counted, the state untouched;
+- the link saying "on the ground" (landed, disarmed, idle thrust) while the track moves faster than
+  a touchdown is a glitch: ignored by the observer, counted;
 - a changed airframe (observer/change.py: the thrust gain fitted over seconds departs from the
   learned one) is kept in ``changes`` and counted, and the observer learns its gain afresh at the
   position it was decided at (in replay too: a batch is run again up to it).
@@ -37,6 +39,9 @@ from .observer.flight import _ERRORS as OBSERVER_ERRORS
 from .observer.flight import FlightConfig, FlightObserver
 from .sample_columns import SampleColumns
 from .samples import AttitudeSample, GroundTruth, LandedState, PositionSample, Sample, ThrustSample
+
+
+GROUND_DENIED = "ignored: on the ground by the link, moving by the track"
 
 
 class Estimator:
@@ -232,6 +237,9 @@ class Estimator:
         gaps = int((flags[:, L.F_RESTARTED] & (rows[:, L.P_RESTART] == 0.0)).sum())
         if gaps:
             self.counts["restart: gap"] += gaps
+        denied = self.observer.counters.ground_denied - self.counts[GROUND_DENIED]
+        if denied > 0:  # the link said landed, disarmed or idle while the track moved: a glitch
+            self.counts[GROUND_DENIED] += denied
         return EstimateColumns.from_observer(rows, out, flags, W, ref, paper_v, paper_w)
 
     @property

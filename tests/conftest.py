@@ -14,6 +14,25 @@ def _kernels_ready():
     warm_kernels()
 
 
+@pytest.fixture(autouse=True)
+def _logging_as_it_was():
+    """The root logger's handlers and level put back after each test: a CLI called in-process
+    (``setup_logging``, the plant's ``basicConfig``) binds a handler to that test's captured
+    stderr, which later tests' daemons would write to once pytest has closed it."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield
+    for h in root.handlers[:]:
+        if h not in handlers:
+            root.removeHandler(h)
+    for h in handlers:
+        if h not in root.handlers:
+            root.addHandler(h)
+    root.setLevel(level)
+
+
 # The public flight logs beside the checkout (../shared/data/logs, see its README). CI always has
 # them and sets PI_OBSERVER_REQUIRE_SHARED=1 (.ci/run), which turns their absence into a failure;
 # on any other clone a test that needs them is skipped with the reason.

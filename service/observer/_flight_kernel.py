@@ -30,6 +30,7 @@ from numba.experimental import structref
 from ._unmanaged import borrowed_view, unmanaged
 from .layout import (
     C_GATED,
+    C_GROUND_DENIED,
     C_JUMPS,
     C_LIFTOFFS,
     C_RESTARTS,
@@ -87,6 +88,12 @@ WEIGHT_POW = 2.0  # the log-odds relax to this times the log ratio of the models
 LEAD_ODDS = -4.0  # the physics model's log-odds when it starts on the ground (weight 2 %)
 V_PIN = 0.05  # m/s: how still a vehicle on the ground is taken to be
 V_REST = 0.3  # m/s: slower than this, without thrust, the vehicle may be sitting on the ground
+V_TOUCH = 1.0  # m/s: faster than this (the track's speed) the vehicle is not on the ground, whatever the
+# link says: land detectors say "landed" a second or more after the touchdown, at rest; one glitched
+# landed, disarmed or idle sample mid-flight otherwise pinned the track and held it down (RMSE 0.33
+# m/s over the next 10 s of a figure-8, docs/observer.md sec. 7)
+V_FLY_XY = 1.5  # m/s: on the ground by the phase, the detector saying airborne, and the track moving this
+# fast horizontally: lift-off evidence, as a climb is (a glitch taken at a slow moment, then level flight)
 NOISE_WARMUP = 25  # second differences before the noise estimate replaces its prior (and outliers are judged)
 JUMP_ACC = 30.0  # m/s^2: a raw second difference over this (3 g) before then is a position jump, not flight
 THR_AIR_S = 10.0  # s: memory of the thrust level in the air (the idle rule's reference besides the learned hover)
@@ -809,14 +816,18 @@ def _measure(st, i, y, h, pinned, lcoef, prm, wk, orow, frow, counts):
 @njit(cache=True)
 def _phase(st, i, landed, armed, t, h, z_prev, prm, counts):
     """Ground / air. Ground while the detector says landed or the vehicle is disarmed (or the
-    thrust is below MIN_THRUST); air again only with lift-off evidence (LIFT_M above the ground
-    level, or climbing at 0.3 m/s for 2 samples with 5 cm of height), because the detector flips
-    to airborne seconds before the vehicle leaves the ground. ``z_prev``: the height estimate at
+    thrust is below MIN_THRUST), once the track is slower than V_TOUCH (a claim while it moves is
+    a glitch: counted, ignored); air again only with lift-off evidence (LIFT_M above the ground
+    level, or climbing at 0.3 m/s with 5 cm of height, or moving at V_FLY_XY horizontally, for 2
+    samples), because the detector flips to airborne seconds before the vehicle leaves the ground. ``z_prev``: the height estimate at
     the previous sample. Returns whether it lifted off."""
     low = thrust_valid(st, i, t, prm) and st.thrust[i] < prm[MIN_THRUST]
     said_ground = landed == 1 or armed == 0 or low
     zc = st.x[i, 2, CV, 0]
     if st.phase[i] == PHASE_AIR:
+        if said_ground and _track_speed(st, i, 3) > V_TOUCH:
+            counts[C_GROUND_DENIED] += 1
+            return False
         if said_ground:
             st.phase[i] = PHASE_GROUND
             st.z_ground[i] = zc
@@ -847,7 +858,8 @@ def _phase(st, i, landed, armed, t, h, z_prev, prm, counts):
             st.mu[i, a, PHYS] = 1.0 / (1.0 + np.exp(-LEAD_ODDS)) if prm[TWO_MODELS] > 0.0 else 0.0
             st.mu[i, a, CV] = 1.0 - st.mu[i, a, PHYS]
     height = st.z_ground[i] - zc
-    st.climb[i] = st.climb[i] + 1 if (-st.x[i, 2, CV, 1] > 0.3 and height > 0.05) else 0
+    climbing = -st.x[i, 2, CV, 1] > 0.3 and height > 0.05
+    st.climb[i] = st.climb[i] + 1 if (climbing or _track_speed(st, i, 2) > V_FLY_XY) else 0
     if height > prm[LIFT_M] or st.climb[i] >= 2:
         st.phase[i] = PHASE_AIR
         st.lead[i] = False
@@ -859,6 +871,15 @@ def _phase(st, i, landed, armed, t, h, z_prev, prm, counts):
             _leap(st, i, 2.0 * (zc - z_prev) / h)
         return True
     return False
+
+
+@njit(cache=True, inline="always")
+def _track_speed(st, i, axes):
+    """The track's (constant-velocity filter's) speed over the first ``axes`` axes (2: horizontal)."""
+    s = 0.0
+    for a in range(axes):
+        s += st.x[i, a, CV, 1] ** 2
+    return np.sqrt(s)
 
 
 @njit(cache=True, inline="always")

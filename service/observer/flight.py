@@ -221,6 +221,8 @@ class FlightCounters:
     jumps = property(lambda self: int(self.counts[L.C_JUMPS]),
                      doc="position jumps absorbed (the track moved with them)")
     liftoffs = property(lambda self: int(self.counts[L.C_LIFTOFFS]))
+    ground_denied = property(lambda self: int(self.counts[L.C_GROUND_DENIED]),
+                             doc='samples said on the ground while the track moved (ignored)')
     touchdowns = property(lambda self: int(self.counts[L.C_TOUCHDOWNS]))
 
 

@@ -61,4 +61,5 @@ C_TRACK_RESETS = 2  # the track was re-anchored on the measurements (two outlier
 C_JUMPS = 3  # position jumps absorbed
 C_LIFTOFFS = 4  # ground -> air transitions
 C_TOUCHDOWNS = 5  # air -> ground transitions
-N_COUNTS = 6
+C_GROUND_DENIED = 6  # samples the link said "on the ground" (landed, disarmed, idle) while the track moved
+N_COUNTS = 7

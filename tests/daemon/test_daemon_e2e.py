@@ -33,7 +33,7 @@ def test_pymavlink_source_end_to_end_with_rerun_file(tmp_path):
     try:
         _daemon, summary = run_daemon_while(plant, source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / SPEED + 30)
     finally:
-        plant.stop()
+        print("plant:", plant.stop().strip() or "(nothing on stderr)")
     err = rmse_after(collect.estimates, collect.truths, 20.0)
     ref = rmse_after_ref(collect)
     print(f"pymavlink e2e: {summary.estimates} estimates, RMSE after 20 s {err:.4f} m/s (EKF reference {ref:.4f})")
@@ -130,11 +130,12 @@ def test_mavsdk_source_end_to_end(position_time, tmp_path):
     try:
         _daemon, summary = run_daemon_while(plant, source, [collect, RerunSink(f"save:{rrd}")], FLIGHT_S / speed + 30)
     finally:
-        plant.stop()
+        print("plant:", plant.stop().strip() or "(nothing on stderr)")
     check_rrd(rrd, collect)
     err = rmse_after(collect.estimates, collect.truths, 20.0)
     print(f"mavsdk e2e ({position_time}): {summary.estimates} estimates, RMSE after 20 s {err:.4f} m/s, "
           f"source {summary.source}, ignored {summary.ignored}, estimator {summary.estimator}")
+    explain(summary, collect)
     assert err is not None and math.isfinite(err)
     assert 0.01 < err < 0.25, err
     bench = benchmark_rmse(rate_hz=RATES["LOCAL_POSITION_NED"], duration_s=FLIGHT_S + 4)

@@ -88,3 +88,46 @@ def test_a_reset_among_the_first_positions_is_no_noise():
     assert np.all(est < 3 * 0.0015), est
     err = lambda o: np.sqrt(np.mean(np.sum((o[late, L.O_VEL:L.O_VEL + 3] - s.vel_true[0][late]) ** 2, axis=1)))
     assert err(out) < 1.1 * err(clean) + 0.005, (err(out), err(clean))
+
+
+@pytest.mark.parametrize("claim", ["landed", "disarmed"])
+def test_one_glitched_on_the_ground_sample_in_flight_changes_nothing(claim):
+    """A single position row saying landed (or disarmed) mid-flight at speed, as a land detector's
+    glitch or a link's stale state would: the track is moving far faster than any touchdown, so the
+    claim is counted and ignored, and every estimate is the clean run's. (Before, that one row took
+    the observer to the ground and held it there through level flight: RMSE 0.33 m/s over 10 s.)"""
+    s = prepare(load_scenario("figure8"), [0], CASE["noise-0.05"], 60.0)
+    rows, ins, ptr = (a.copy() for a in s.events[0])
+    speed = np.linalg.norm(s.vel_true[0], axis=1)
+    k = int(np.flatnonzero((s.t[0] > 30.0) & (speed > 3.0))[0])
+    rows[k, L.P_LANDED if claim == "landed" else L.P_ARMED] = 1.0 if claim == "landed" else 0.0
+    clean, *_ = FlightObserver().run(*s.events[0])
+    obs = FlightObserver()
+    out, *_ = obs.run(rows, ins, ptr)
+    assert obs.counters.ground_denied == 1 and obs.counters.touchdowns == 0
+    assert np.array_equal(out, clean)
+
+
+def test_a_glitch_taken_at_rest_is_undone_by_level_flight():
+    """A claim the observer cannot tell from a touchdown (the vehicle slow, as in a hover) takes it to
+    the ground; when it then flies off level (no climb to see), its horizontal speed is the
+    lift-off evidence: it is in the air again within a second of moving at V_FLY_XY."""
+    from service.observer._flight_kernel import V_FLY_XY
+
+    s = prepare(load_scenario("waypoint_steps"), [0], CASE["noise-0.05"], None)
+    rows, ins, ptr = (a.copy() for a in s.events[0])
+    t, v = s.t[0], s.vel_true[0]
+    clean, *_ = FlightObserver().run(*s.events[0])
+    air = clean[:, L.O_PHASE] == L.PHASE_AIR
+    t_air = t[np.argmax(air)]
+    speed = np.linalg.norm(v, axis=1)
+    slow = np.flatnonzero(air & (t > t_air + 5.0) & (speed < 0.5))  # a hover at a waypoint
+    assert len(slow), "the flight has no hover to glitch in"
+    k = int(slow[0])
+    rows[k, L.P_LANDED] = 1.0
+    obs = FlightObserver()
+    out, *_ = obs.run(rows, ins, ptr)
+    assert obs.counters.touchdowns == 1 and obs.counters.liftoffs >= 1
+    fast = int(np.flatnonzero((t > t[k]) & (np.linalg.norm(v[:, :2], axis=1) > V_FLY_XY))[0])
+    back = int(np.flatnonzero((t > t[k]) & (out[:, L.O_PHASE] == L.PHASE_AIR))[0])
+    assert t[back] - t[fast] < 1.0, (t[k], t[fast], t[back])

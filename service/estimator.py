@@ -40,7 +40,6 @@ from .observer.flight import FlightConfig, FlightObserver
 from .sample_columns import SampleColumns
 from .samples import AttitudeSample, GroundTruth, LandedState, PositionSample, Sample, ThrustSample
 
-
 GROUND_DENIED = "ignored: on the ground by the link, moving by the track"
 
 

@@ -819,8 +819,8 @@ def _phase(st, i, landed, armed, t, h, z_prev, prm, counts):
     thrust is below MIN_THRUST), once the track is slower than V_TOUCH (a claim while it moves is
     a glitch: counted, ignored); air again only with lift-off evidence (LIFT_M above the ground
     level, or climbing at 0.3 m/s with 5 cm of height, or moving at V_FLY_XY horizontally, for 2
-    samples), because the detector flips to airborne seconds before the vehicle leaves the ground. ``z_prev``: the height estimate at
-    the previous sample. Returns whether it lifted off."""
+    samples), because the detector flips to airborne seconds before the vehicle leaves the ground.
+    ``z_prev``: the height estimate at the previous sample. Returns whether it lifted off."""
     low = thrust_valid(st, i, t, prm) and st.thrust[i] < prm[MIN_THRUST]
     said_ground = landed == 1 or armed == 0 or low
     zc = st.x[i, 2, CV, 0]

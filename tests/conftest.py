@@ -16,20 +16,18 @@ def _kernels_ready():
 
 @pytest.fixture(autouse=True)
 def _logging_as_it_was():
-    """The root logger's handlers and level put back after each test: a CLI called in-process
-    (``setup_logging``, the plant's ``basicConfig``) binds a handler to that test's captured
-    stderr, which later tests' daemons would write to once pytest has closed it."""
+    """The handlers a test added to the root logger removed after it, and the level put back: a CLI
+    called in-process (``setup_logging``, the plant's ``basicConfig``) binds a handler to that
+    test's captured stderr, which later tests' daemons would write to once pytest has closed it.
+    pytest's own capture handlers (added and removed per phase by pytest) are left to pytest."""
     import logging
 
     root = logging.getLogger()
-    handlers, level = root.handlers[:], root.level
+    before, level = set(root.handlers), root.level
     yield
     for h in root.handlers[:]:
-        if h not in handlers:
+        if h not in before and not type(h).__module__.startswith("_pytest"):
             root.removeHandler(h)
-    for h in handlers:
-        if h not in root.handlers:
-            root.addHandler(h)
     root.setLevel(level)
 
 

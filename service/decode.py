@@ -20,7 +20,9 @@ the recorder's stamp in a tlog; NaN where unknown). The rules that span messages
   autopilot's HEARTBEAT ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``. Neither message carries a
   time: a LandedState takes the latest autopilot time the decoder has read from the vehicle's
   used messages (``time_s``: the time of ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
-  GLOBAL_POSITION_INT, ATTITUDE_TARGET, whatever their rule says, or of an ODOMETRY sample);
+  GLOBAL_POSITION_INT, ATTITUDE_TARGET, taken or not, but not those whose values their rule rejects:
+  a NaN position with a wrong time stamped the next LandedState with it, a jump of the clock that the
+  source took for a reboot; or of an ODOMETRY sample);
   before any, the state is held, not emitted. Each carries the latest value of the other.
 - the autopilot (HEARTBEAT ``autopilot``): ArduPilot's ATTITUDE_TARGET.thrust is the throttle
   before angle boost, read as the motors' collective (``ardupilot_collective``); PX4's is already
@@ -368,9 +370,9 @@ def _position(st, m: int, j: int, k: int, t_over: float, r32, r33, r331, why, va
     out[P_GEO] = 0.0
     w = local_position_ned(r32[k], out) if m == 32 else odometry(r331[k], out) if m == 331 else \
         global_position_int(r33[k], out)
-    if w:
+    if w:  # a value its rule rejects (NaN, out of range): its time is no better, it sets no clock
         why[j] = w
-        return clock
+        return np.nan
     if m == 33 and st[S_HAS_ORIGIN] == 0:  # the first fix taken is the origin (without HOME_POSITION)
         st[S_HAS_ORIGIN] = 1.0
         st[S_ORIGIN:S_ORIGIN + 3] = out[P_XYZ:P_XYZ + 3]
@@ -392,9 +394,9 @@ def _input(st, m: int, j: int, k: int, t_over: float, r30, r31, r83, why, I, n) 
         t, w, kind = r83[k]["time_boot_ms"] * 1e-3, attitude_target(r83[k], out, ardupilot), KIND_THRUST
     if not math.isnan(t_over):
         t = t_over
-    if w:
+    if w:  # rejected values: their time sets no clock (a corrupt or forged frame would move it)
         why[j] = w
-        return t
+        return np.nan
     out[I_SEQ], out[I_T], out[I_KIND] = j, t, kind
     n[1] += 1
     return t

@@ -439,15 +439,17 @@ class PymavlinkSource(Source):
         self._track(msg, isinstance(sample, _TIMED))
         if sample is not None:
             if not isinstance(sample, GroundTruth):
-                self._check_time(sample.t_s)
+                self._check_time(sample.t_s, msg.get_type())
             self._emit(sample, arrival_ns)
 
-    def _check_time(self, t: float) -> None:
+    def _check_time(self, t: float, name: str = "") -> None:
         """A reboot is the autopilot clock going back and staying back (service.epochs: one stale
-        or forged frame is not a reboot): the rates are asked for again."""
+        or forged frame is not a reboot): the rates are asked for again. ``name``: the message
+        that confirmed it (said in the event)."""
         last = self._clock.last
         if self._clock.see(t) == REBOOT:
-            self._event("reboot", f"autopilot time went back {last:.2f} -> {t:.2f} s: reboot", "warning", t)
+            by = f" ({name})" if name else ""
+            self._event("reboot", f"autopilot time went back {last:.2f} -> {t:.2f} s{by}: reboot", "warning", t)
             self._start_rate_requests("reboot")
 
     def _track(self, msg, telemetry: bool) -> None:

@@ -11,7 +11,8 @@ import time
 
 import numpy as np
 import pytest
-from daemon_helpers import Collect, Plant, free_udp_port, rmse_after, run_daemon, split_epochs, velocity_errors
+from daemon_helpers import (Collect, Plant, ProcessPlant, free_udp_port, rmse_after, run_daemon, run_daemon_while,
+                            split_epochs, velocity_errors)
 from pymavlink.dialects.v20 import common as mavlink2
 
 from service.sources.base import parse_connect
@@ -192,13 +193,15 @@ def _garbage(n: int) -> list[bytes]:
 
 @pytest.mark.slow
 def test_garbage_datagrams_mixed_into_the_stream():
+    # the plant as its own process, the daemon until it has landed: in-process at 4x beside a busy
+    # worker it fell behind real time and the daemon's 5 s saw too little flight to score
     port = free_udp_port()
     relay = Relay(port, garbage=_garbage)
-    plant = Plant(f"udpout:127.0.0.1:{relay.port}", speed=4.0, duration_s=30.0)
+    plant = ProcessPlant(f"udpout:127.0.0.1:{relay.port}", speed=4.0, duration_s=24.0)
     collect = Collect()
     plant.start()
     try:
-        _daemon, summary = run_daemon(_source(port), [collect], 20.0 / 4.0)
+        _daemon, summary = run_daemon_while(plant, _source(port), [collect], 24.0 / 4.0 + 30.0)
     finally:
         plant.stop()
         relay.close()
@@ -210,7 +213,7 @@ def test_garbage_datagrams_mixed_into_the_stream():
     assert summary.ignored.get("LOCAL_POSITION_NED: non-finite position", 0) > 50
     assert summary.ignored.get("system 42 (not the target)", 0) > 50
     assert "bad data" in collect.texts() and "system 42" in collect.texts()
-    assert summary.estimator.get("reset: time went back (reboot)", 0) == 0
+    assert summary.estimator.get("reset: time went back (reboot)", 0) == 0 and "reboot" not in collect.texts()
     # counted against what arrived (a plant starved of CPU sends fewer: 465 of 486 once under load), not
     # against the wall clock: the garbage costs no position that reached the estimator
     delivered = summary.samples["PositionSample"]

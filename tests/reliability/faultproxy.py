@@ -18,6 +18,7 @@ import heapq
 import random
 import select
 import socket
+import struct
 import threading
 import time
 from collections import Counter
@@ -55,6 +56,19 @@ def _rewrite_sysid(data: bytes, sysid: int) -> bytes:
     return bytes(out + data[i:])
 
 
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: struct timespec on CLOCK_REALTIME
+
+
+def _arrival(ancdata) -> float:
+    """The kernel's receive time of a datagram (SO_TIMESTAMPNS) on the monotonic clock; now if absent."""
+    mono = time.monotonic()
+    for level, kind, raw in ancdata:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(raw) >= 16:
+            sec, nsec = struct.unpack("qq", raw[:16])
+            return min(mono, mono - (time.time() - (sec + nsec * 1e-9)))
+    return mono
+
+
 class FaultProxy:
     def __init__(self, daemon_port: int, seed: int = 0, second_sysid: int = 2):
         self.daemon = (LOOPBACK, daemon_port)
@@ -63,6 +77,8 @@ class FaultProxy:
         self.sock2 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock2.bind((LOOPBACK, 0))
         self.port, self.port2 = self.sock.getsockname()[1], self.sock2.getsockname()[1]
+        for sk in (self.sock, self.sock2):  # the kernel's arrival time of each datagram (below)
+            sk.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         self.second_sysid = second_sysid
         self.rng = random.Random(seed)
         self.loss = self.dup = self.reorder = self.burst_p = 0.0
@@ -113,8 +129,11 @@ class FaultProxy:
             m.seq = (m.seq + 1) % 256
         return out
 
-    def _toward_daemon(self, data: bytes) -> None:
-        r, now = self.rng, time.monotonic()
+    def _toward_daemon(self, data: bytes, now: float) -> None:
+        """``now``: when the datagram reached this proxy's socket (monotonic), not when this thread got
+        to it: a proxy thread starved for 0.3 s would otherwise give a backlog of 1.2 simulated seconds
+        (at 4x) one ``now`` and the jitter would shuffle it whole, a reordering by 1 s no link made."""
+        r = self.rng
         if self.clock_offset_ms:
             data = self._shift_clock(data)
         if self._burst_left > 0:
@@ -169,15 +188,16 @@ class FaultProxy:
             ready = select.select([self.sock, self.sock2], [], [], timeout)[0]
             for s in ready:
                 try:
-                    data, addr = s.recvfrom(65535)
+                    data, anc, _flags, addr = s.recvmsg(65535, socket.CMSG_SPACE(16))
                 except OSError:
                     continue
+                arrived = _arrival(anc)
                 if self.dead:
                     self.counts["dead link"] += 1
                     continue
                 if s is self.sock2:
                     self.counts["second vehicle"] += 1
-                    self._toward_daemon(_rewrite_sysid(data, self.second_sysid))
+                    self._toward_daemon(_rewrite_sysid(data, self.second_sysid), arrived)
                 elif addr == self.daemon:
                     self.counts["daemon -> plant"] += 1
                     if self.plant is not None:
@@ -185,7 +205,7 @@ class FaultProxy:
                 else:
                     self.plant = addr
                     self.counts["plant -> daemon"] += 1
-                    self._toward_daemon(data)
+                    self._toward_daemon(data, arrived)
             self._flush()
 
     def close(self) -> None:

@@ -194,3 +194,24 @@ def test_mavsdk_values_take_the_same_rules():
     assert p.t_s == 1.8 and p.pos_ned.tolist() == [1.0, 2.0, -3.0] and p.ref_vel_ned is None
     assert run("HEARTBEAT", {"autopilot": 12, "base_mode": 128}) == [LandedState(1.8, False, True)]
     assert dec.ignored == {"ATTITUDE_QUATERNION: not a unit quaternion": 1, "ATTITUDE_TARGET: thrust outside 0..1": 1}
+
+
+def test_a_rejected_frame_sets_no_clock():
+    """A frame whose values its rule rejects (a NaN position, a NaN thrust) is as suspect in its time:
+    it must not become the time of the next LandedState. (A relay's NaN position timed 15 s ahead
+    stamped the next EXTENDED_SYS_STATE with it; the source took the clock's jump back for a reboot.)"""
+    mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    sent = [mav.heartbeat_encode(2, 12, 128 | 1, 0, 4, 3),  # a PX4 quadrotor, armed
+            mav.attitude_encode(5000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            mav.local_position_ned_encode(20000, float("nan"), 0.0, -5.0, 0.0, 0.0, 0.0),
+            mav.attitude_target_encode(30000, 0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, float("nan")),
+            mav.extended_sys_state_encode(0, 2)]
+    parser = mav2.MAVLink(None)
+    frames = [parser.parse_char(m.pack(mav)) for m in sent]
+    dec = MavlinkDecoder()
+    out = [dec.decode(f) for f in frames]
+    assert out[2] is None and out[3] is None  # both rejected (counted)
+    landed = out[4]
+    assert isinstance(landed, LandedState) and landed.landed is False and landed.armed is True
+    assert landed.t_s == 5.0, landed
+    assert dec.time_s == 5.0

@@ -11,8 +11,17 @@ import time
 
 import numpy as np
 import pytest
-from daemon_helpers import (Collect, Plant, ProcessPlant, free_udp_port, rmse_after, run_daemon, run_daemon_while,
-                            split_epochs, velocity_errors)
+from daemon_helpers import (
+    Collect,
+    Plant,
+    ProcessPlant,
+    free_udp_port,
+    rmse_after,
+    run_daemon,
+    run_daemon_while,
+    split_epochs,
+    velocity_errors,
+)
 from pymavlink.dialects.v20 import common as mavlink2
 
 from service.sources.base import parse_connect

@@ -142,7 +142,12 @@ def test_link_dies_and_comes_back():
     t, err = errors(sink.estimates, sink.truths)
     print(f"\nlink dead {outage:g} s: recovered in {rec:.2f} s (error < {BOUND_MPS} m/s after that); "
           f"link losses {summary.link_losses}, longest outage {summary.longest_outage_s:.1f} s; proxy {dict(counts)}; "
-          f"back at {marks['back_t']:.2f} s; the last errors {np.round(err[-8:], 2)} at {np.round(t[-8:], 2)}")
+          f"back at {marks['back_t']:.2f} s; the last errors {np.round(err[-8:], 2)} at {np.round(t[-8:], 2)}; "
+          f"estimator {summary.estimator}")
+    from service.scoring import scored
+    print("the last estimates", np.round(sink.estimates.vel_ned[-8:], 2).tolist(), "truth there",
+          np.round(scored(sink.estimates.take(slice(-8, None)), sink.truths), 2).tolist(),
+          "truth times", np.round(sink.truths.t_s[-12:], 3).tolist())
     assert summary.link_losses == 1 and summary.longest_outage_s >= outage - 0.5
     assert rec <= RECOVER_S
 

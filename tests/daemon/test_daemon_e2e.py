@@ -61,6 +61,15 @@ def explain(summary, collect) -> None:
     print("\n".join(summary.lines()))
     print("\n".join(f"{lvl}: {text}" for lvl, text in collect.events if lvl != "info"))
     t, e = velocity_errors(collect.estimates, collect.truths)
+    cols, tr = collect.estimates, collect.truths
+    if len(cols.t_s) > 100 and len(tr.t_s) > 100:  # a timing fault shows as an error that a shift removes
+        from service.scoring import rmse, truth_at
+        late = cols.t_s >= cols.t_s[0] + 10.0
+        lags = np.arange(-0.5, 0.501, 0.01)
+        errs = [rmse(cols.vel_ned, truth_at(cols.t_s + lag, tr.t_s, tr.vel_ned), late) or np.inf for lag in lags]
+        k = int(np.argmin(errs))
+        print(f"truth shifted by {lags[k]:+.2f} s fits best: RMSE after 10 s {errs[k]:.3f} (unshifted "
+              f"{errs[len(lags) // 2]:.3f}); weights at the end {np.round(cols.weights[-1], 3).tolist()}")
     if len(t):
         bins = np.arange(np.floor(t[0]), t[-1] + 2.0, 2.0)
         print("error per 2 s:", " ".join(f"{b:.0f}:{np.sqrt(np.nanmean(e[(t >= b) & (t < b + 2)] ** 2)):.2f}"

@@ -9,8 +9,11 @@ What comes from where:
   * ``"matched"`` (default): MAVSDK's MavlinkDirect plugin also delivers the raw
     LOCAL_POSITION_NED; the telemetry sample is paired with the raw message carrying the very
     same position (both are the same float32 values, so the match is exact) and takes its
-    ``time_boot_ms``. A sample with no partner within 0.25 s falls back to the receiver clock
-    (below) and is counted.
+    ``time_boot_ms``. A sample with no partner within 0.25 s is dropped and counted while the raw
+    stream flows (MAVSDK dropped that frame's callback: a slow Python side; timed by the receiver
+    clock among exactly timed neighbours it went back and forth by a second, which the estimator
+    took for reboots, against PX4 at 5x); with no raw LOCAL_POSITION_NED for ``RAW_ALIVE_S`` it
+    falls back to the receiver clock (below), counted.
   * ``"receiver"``: the receiver's monotonic clock at delivery, mapped onto the autopilot's
     clock with the offset seen on the attitude stream (which does carry ``time_boot_ms``):
     offset = the smallest (receipt - autopilot time) over the last 2 s, i.e. the least delayed
@@ -62,6 +65,7 @@ from .base import Endpoint, Source
 log = logging.getLogger(__name__)
 
 MATCH_WAIT_S = 0.25
+RAW_ALIVE_S = 2.0  # a raw LOCAL_POSITION_NED within this long: the matched timing is working
 OFFSET_WINDOW_S = 2.0
 LANDED_STATE_HZ = 2.0
 MAV_AUTOPILOT_PX4 = 12  # the HEARTBEAT record MAVSDK's armed flag is decoded as
@@ -189,6 +193,7 @@ class MavsdkSource(Source):
         self._tasks: list[asyncio.Task] = []
         self._stamps: OrderedDict[tuple, float] = OrderedDict()  # LOCAL_POSITION_NED xyz -> time
         self._pending: deque = deque()  # telemetry positions waiting for their raw message
+        self._raw_seen = float("-inf")  # monotonic time of the last raw LOCAL_POSITION_NED
         self._clock = ClockMap()
         self._att_clock = RebootDetector(REBOOT_BACK_S, REBOOT_CONFIRM)  # the attitude stream's clock
         self.decoder = MavlinkDecoder(position_source="LOCAL_POSITION_NED")  # target: the system MAVSDK found
@@ -347,6 +352,9 @@ class MavsdkSource(Source):
                 self._emit_position(t, pos, ref, arrival)
             elif now - recv_s > MATCH_WAIT_S:
                 self._pending.popleft()
+                if now - self._raw_seen <= RAW_ALIVE_S:  # its own raw frame was dropped: no time for it
+                    self.counts["positions dropped (their raw frame never came: MAVSDK dropped it)"] += 1
+                    continue
                 self.counts["positions timed by the receiver clock (no raw match)"] += 1
                 self._emit_by_clock(pos, ref, arrival, recv_s)
             else:
@@ -409,6 +417,7 @@ class MavsdkSource(Source):
                 self._skip(f"{name}: malformed ({type(exc).__name__})")
 
     def _on_local_position(self, f: dict, arrival: int) -> None:
+        self._raw_seen = time.monotonic()
         self._stamps[(float(f["x"]), float(f["y"]), float(f["z"]))] = f["time_boot_ms"] * 1e-3
         while len(self._stamps) > 64:
             self._stamps.popitem(last=False)

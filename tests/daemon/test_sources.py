@@ -430,3 +430,36 @@ def test_a_vehicle_heard_without_telemetry_is_asked_for_its_rates_again(monkeypa
     assert texts[0].startswith("(first contact)")
     assert any("no telemetry for 0.4 s" in t for t in texts[1:]), texts
     assert 2 <= len(requests) <= 1 + 2.0 / 0.4 + 1, requests  # asked again, but not at every heartbeat
+
+
+def test_mavsdk_matched_positions_whose_raw_frame_never_came_are_dropped_not_timed_by_the_receiver(monkeypatch):
+    """MAVSDK drops callbacks a slow Python side does not take ("a subscriber is not keeping up"):
+    a telemetry position whose raw LOCAL_POSITION_NED never came has no autopilot time. While the raw
+    stream flows it is dropped (counted); timed by the receiver clock among exactly timed neighbours it
+    went back and forth by a second (PX4 at 5x: two false reboots). With no raw stream at all the
+    receiver clock is the fallback, as before."""
+    import service.sources.mavsdk_source as M
+
+    async def go(raw_flows: bool):
+        src = M.MavsdkSource(parse_connect("udpout://127.0.0.1:9"))
+        src._sysid = 1
+        src._decode("HEARTBEAT", {"autopilot": M.MAV_AUTOPILOT_PX4, "base_mode": 128}, 0)  # the vehicle
+        src._clock.add(time_now := 100.0, 5.0)  # the attitude stream's offset: autopilot = receipt - 95 s
+        clock = [time_now]
+        monkeypatch.setattr(M.time, "monotonic", lambda: clock[0])
+        if raw_flows:
+            src._on_local_position({"x": 1.0, "y": 2.0, "z": -3.0, "time_boot_ms": 5000}, 0)
+        src._pending.append(((9.0, 9.0, -9.0), {"x": 9.0, "y": 9.0, "z": -9.0},
+                             {"vx": 0.0, "vy": 0.0, "vz": 0.0}, 0, clock[0]))
+        clock[0] += M.MATCH_WAIT_S + 0.01
+        src._flush_pending()
+        out = []
+        while not src.queue.empty():
+            out.append(src.queue.get_nowait().item)
+        return src, [s for s in out if isinstance(s, PositionSample)]
+
+    src, pos = asyncio.run(go(True))
+    assert pos == [] and src.counts["positions dropped (their raw frame never came: MAVSDK dropped it)"] == 1
+    src, pos = asyncio.run(go(False))
+    assert len(pos) == 1 and src.counts["positions timed by the receiver clock (no raw match)"] == 1
+    assert abs(pos[0].t_s - 5.0) < 0.02  # the receipt mapped onto the autopilot clock

@@ -98,12 +98,14 @@ def test_rerun_viewer_refusing_connections_does_not_stop_estimation():
 
     closed = free_udp_port()  # nothing listens on this TCP port either (loopback, just probed)
     port = free_udp_port()
-    plant = Plant(f"udpout:127.0.0.1:{port}", speed=4.0, duration_s=30.0)
+    # the plant as its own process, the daemon until it has landed (a fixed 3.5 s of wall time beside a
+    # loaded suite once held no estimate 5 s past the first one to score)
+    plant = ProcessPlant(f"udpout:127.0.0.1:{port}", speed=4.0, duration_s=14.0)
     collect = Collect()
     viewer = RerunSink(f"connect:rerun+http://127.0.0.1:{closed}/proxy")
     plant.start()
     try:
-        _daemon, summary = run_daemon(_source(port), [viewer, collect], 14.0 / 4.0)
+        _daemon, summary = run_daemon_while(plant, _source(port), [viewer, collect], 14.0 / 4.0 + 30.0)
     finally:
         plant.stop()
     p95, span = _recovered_after(collect.estimates, collect.truths, collect.estimates.t_s[0])

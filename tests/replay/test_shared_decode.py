@@ -198,7 +198,7 @@ def test_mavsdk_values_take_the_same_rules():
 
 def test_a_rejected_frame_sets_no_clock():
     """A frame whose values its rule rejects (a NaN position, a NaN thrust) is as suspect in its time:
-    it must not become the time of the next LandedState. (A relay's NaN position timed 15 s ahead
+    it must not become the time of the next LandedState. (A relay's NaN position timed 14.6 s ahead
     stamped the next EXTENDED_SYS_STATE with it; the source took the clock's jump back for a reboot.)"""
     mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     sent = [mav.heartbeat_encode(2, 12, 128 | 1, 0, 4, 3),  # a PX4 quadrotor, armed
